@@ -1,0 +1,69 @@
+//! The `seeq` command line.
+
+pub mod score;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::checkpoint::{DeviceSpec, Precision};
+use crate::demo::Preset;
+
+#[derive(Debug, Parser)]
+#[command(name = "seeq", version, about = "Serve, score with and train SeeQ critics for robot fleets")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Write a deterministic random checkpoint (the built-in DEMO model by default; not SeeQ-3B).
+    DemoCheckpoint {
+        /// Directory to write config.json, model.safetensors, tokenizer.json and norm_stats.json into.
+        #[arg(long)]
+        out: PathBuf,
+        /// Model size. `medium` and `seeq3b` (about 12 GB in f32) are for benchmarks.
+        #[arg(long, value_enum, default_value = "demo")]
+        preset: Preset,
+        #[arg(long, default_value_t = crate::demo::DEMO_SEED)]
+        seed: u64,
+    },
+    /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
+    Score {
+        #[command(flatten)]
+        model: ModelArgs,
+        /// Request JSON (see README); image paths are relative to it.
+        #[arg(long)]
+        request: PathBuf,
+    },
+}
+
+/// Which checkpoint to load and where.
+#[derive(Debug, Clone, Args)]
+pub struct ModelArgs {
+    /// Checkpoint directory or hub repo id (owner/name[@revision]). Default: the built-in demo model.
+    #[arg(long, env = "SEEQ_CHECKPOINT")]
+    pub checkpoint: Option<String>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, env = "SEEQ_DEVICE", default_value = "cpu")]
+    pub device: DeviceSpec,
+    /// Weight precision: f32, or bf16/f16 on devices that support them.
+    #[arg(long, env = "SEEQ_DTYPE", value_enum, default_value = "f32")]
+    pub dtype: Precision,
+}
+
+impl ModelArgs {
+    /// The checkpoint to load: the one given, or the built-in demo (materialised on first use).
+    pub fn checkpoint_spec(&self) -> crate::Result<String> {
+        match &self.checkpoint {
+            Some(spec) => Ok(spec.clone()),
+            None => Ok(crate::demo::builtin_demo_dir()?.display().to_string()),
+        }
+    }
+
+    pub fn load(&self) -> crate::Result<crate::checkpoint::LoadedCritic> {
+        let device = self.device.open()?;
+        crate::checkpoint::LoadedCritic::load(&self.checkpoint_spec()?, &device, self.dtype)
+    }
+}

@@ -1,0 +1,216 @@
+//! The built-in demo checkpoint: a tiny PaliGemma-shaped critic with deterministic random weights, a
+//! Gemma-style tokenizer and norm stats, written in the real checkpoint format. It has the real input
+//! shapes (three 224x224 cameras, 60x14 action chunks) so every serving path runs on it, but it is
+//! **not** SeeQ-3B and its scores are meaningless.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokenizers::decoders::byte_fallback::ByteFallback;
+use tokenizers::decoders::fuse::Fuse;
+use tokenizers::decoders::sequence::Sequence;
+use tokenizers::decoders::DecoderWrapper;
+use tokenizers::models::bpe::BPE;
+use tokenizers::normalizers::replace::Replace;
+use tokenizers::{AddedToken, Tokenizer};
+
+use crate::error::{Error, Result};
+use crate::model::checkpoint::{CONFIG_FILE, NORM_STATS_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
+use crate::model::config::{CheckpointConfig, SeeqConfig, TextConfig, VisionConfig};
+use crate::model::manifest::{expected_tensors, Init, TensorSpec};
+use crate::preprocess::actions::{EmbodimentStats, NormStats, Quantiles};
+
+/// The seed every demo checkpoint is made from.
+pub const DEMO_SEED: u64 = 0x5EE9;
+/// The demo's only embodiment.
+pub const DEMO_EMBODIMENT: &str = "bimanual_eef";
+pub const CAMERA_NAMES: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"];
+
+/// Model sizes with PaliGemma's structure. `Demo` is what `serve` runs by default; `Medium` and
+/// `Seeq3b` exist for benchmarks (random weights, never in CI: 3B takes ~12 GB in f32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    Demo,
+    Medium,
+    Seeq3b,
+}
+
+impl Preset {
+    pub fn config(self, vocab_size: usize) -> CheckpointConfig {
+        let (vision, text) = match self {
+            Preset::Demo => (vision(64, 128, 2, 4), text(128, 256, 2, 4, 32, vocab_size)),
+            Preset::Medium => (vision(384, 1536, 6, 6), text(1024, 4096, 8, 8, 128, vocab_size)),
+            Preset::Seeq3b => (vision(1152, 4304, 27, 16), text(2048, 16384, 18, 8, 256, vocab_size)),
+        };
+        CheckpointConfig {
+            model_type: "paligemma".into(),
+            architectures: vec!["PaliGemmaForConditionalGeneration".into()],
+            projection_dim: Some(text.hidden_size),
+            image_token_index: None,
+            text_config: text,
+            vision_config: vision,
+            seeq: SeeqConfig {
+                action_dim: 14,
+                action_horizon: 60,
+                camera_names: CAMERA_NAMES.iter().map(|c| c.to_string()).collect(),
+                max_subtask_tokens: 16,
+                chunk_seconds: 1.0,
+                norm_clip: 1.25,
+                max_task_tokens: 128,
+                network: "target".into(),
+                demo: self == Preset::Demo,
+            },
+        }
+    }
+}
+
+fn vision(hidden: usize, mlp: usize, layers: usize, heads: usize) -> VisionConfig {
+    VisionConfig {
+        model_type: "siglip_vision_model".into(),
+        hidden_size: hidden,
+        intermediate_size: mlp,
+        num_hidden_layers: layers,
+        num_attention_heads: heads,
+        num_channels: 3,
+        image_size: 224,
+        patch_size: 14,
+        layer_norm_eps: 1e-6,
+        hidden_act: Some("gelu_pytorch_tanh".into()),
+    }
+}
+
+fn text(hidden: usize, mlp: usize, layers: usize, heads: usize, head_dim: usize, vocab: usize) -> TextConfig {
+    TextConfig {
+        model_type: "gemma".into(),
+        hidden_size: hidden,
+        intermediate_size: mlp,
+        num_hidden_layers: layers,
+        num_attention_heads: heads,
+        num_key_value_heads: 1,
+        head_dim,
+        vocab_size: vocab,
+        rms_norm_eps: 1e-6,
+        rope_theta: Some(10000.0),
+        rope_parameters: None,
+        hidden_activation: Some("gelu_pytorch_tanh".into()),
+        max_position_embeddings: 8192,
+    }
+}
+
+/// A Gemma-style tokenizer (BPE with byte fallback, spaces as "▁", BOS=2, EOS=1, PAD=0, "\n" one token)
+/// over single characters: printable ASCII as tokens, everything else through byte fallback.
+pub fn demo_tokenizer() -> Result<Tokenizer> {
+    let mut vocab: Vec<String> =
+        ["<pad>", "<eos>", "<bos>", "<unk>", "\n", "▁"].iter().map(|s| s.to_string()).collect();
+    vocab.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
+    vocab.extend((33u8..=126).map(|c| (c as char).to_string()));
+    let ids: tokenizers::models::bpe::Vocab = vocab.iter().enumerate().map(|(i, t)| (t.clone(), i as u32)).collect();
+    let err = |e: tokenizers::Error| Error::Tokenizer(e.to_string());
+    let bpe = BPE::builder()
+        .vocab_and_merges(ids, vec![])
+        .unk_token("<unk>".into())
+        .byte_fallback(true)
+        .fuse_unk(true)
+        .build()
+        .map_err(err)?;
+    let mut tokenizer = Tokenizer::new(bpe);
+    tokenizer.with_normalizer(Some(Replace::new(" ", "▁").map_err(err)?));
+    tokenizer.with_decoder(Some(Sequence::new(vec![
+        DecoderWrapper::Replace(Replace::new("▁", " ").map_err(err)?),
+        DecoderWrapper::ByteFallback(ByteFallback::new()),
+        DecoderWrapper::Fuse(Fuse::new()),
+    ])));
+    tokenizer.add_special_tokens(&["<pad>", "<eos>", "<bos>", "<unk>"].map(|t| AddedToken::from(t, true)));
+    Ok(tokenizer)
+}
+
+/// Plausible bimanual EEF delta-action quantiles: positions in metres, rotations in radians, grippers 0..1.
+fn demo_norm_stats(action_dim: usize) -> NormStats {
+    let span = |d: usize| match d % 7 {
+        0..=2 => 0.05,
+        3..=5 => 0.3,
+        _ => 1.0,
+    };
+    let q01 = (0..action_dim).map(|d| if d % 7 == 6 { 0.0 } else { -span(d) }).collect();
+    let q99 = (0..action_dim).map(span).collect();
+    NormStats([(DEMO_EMBODIMENT.to_string(), EmbodimentStats { actions: Quantiles { q01, q99 } })].into())
+}
+
+/// Deterministic values for one tensor: the same name and seed always give the same numbers.
+pub fn random_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
+    let name_hash =
+        spec.name.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100000001b3));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ name_hash);
+    let n: usize = spec.shape.iter().product();
+    let (center, half_width) = match spec.init {
+        // Uniform with std 1/sqrt(fan_in): activations keep their scale through the stack.
+        Init::Projection { fan_in } => (0.0, (3.0 / fan_in as f32).sqrt()),
+        Init::Embedding => (0.0, 0.5),
+        Init::GemmaNorm => (0.0, 0.1),
+        Init::LayerNormWeight => (1.0, 0.1),
+        Init::Bias => (0.0, 0.02),
+        Init::Learned => (0.0, 0.5),
+    };
+    (0..n).map(|_| center + rng.random_range(-half_width..=half_width)).collect()
+}
+
+/// Writes a complete checkpoint of `preset` shape with random weights from `seed` into `out`.
+pub fn write_random_checkpoint(out: &Path, preset: Preset, seed: u64) -> Result<CheckpointConfig> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(format!("creating {}", out.display()), e))?;
+    let tokenizer = demo_tokenizer()?;
+    let cfg = preset.config(tokenizer.get_vocab_size(true));
+    let specs = expected_tensors(&cfg);
+    let data: Vec<(String, Vec<usize>, Vec<u8>)> = specs
+        .iter()
+        .map(|s| {
+            let bytes = random_values(s, seed).iter().flat_map(|v| v.to_le_bytes()).collect();
+            (s.name.clone(), s.shape.clone(), bytes)
+        })
+        .collect();
+    let views = data
+        .iter()
+        .map(|(name, shape, bytes)| {
+            Ok((name.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)?))
+        })
+        .collect::<std::result::Result<Vec<_>, safetensors::SafeTensorError>>()
+        .map_err(|e| Error::checkpoint(out, e.to_string()))?;
+    let metadata = Some(HashMap::from([("format".to_string(), "pt".to_string())]));
+    safetensors::serialize_to_file(views, metadata, &out.join(WEIGHTS_FILE))
+        .map_err(|e| Error::checkpoint(out, e.to_string()))?;
+    write_json(&out.join(CONFIG_FILE), &cfg)?;
+    write_json(&out.join(NORM_STATS_FILE), &demo_norm_stats(cfg.seeq.action_dim))?;
+    tokenizer.save(out.join(TOKENIZER_FILE), true).map_err(|e| Error::Tokenizer(e.to_string()))?;
+    Ok(cfg)
+}
+
+/// Writes the demo checkpoint into `out`.
+pub fn write_demo_checkpoint(out: &Path) -> Result<CheckpointConfig> {
+    write_random_checkpoint(out, Preset::Demo, DEMO_SEED)
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).expect("config types serialize");
+    std::fs::write(path, text + "\n").map_err(|e| Error::io(format!("writing {}", path.display()), e))
+}
+
+/// The built-in demo checkpoint, materialised once under the system temp directory so that it loads
+/// through the same path as any other checkpoint.
+pub fn builtin_demo_dir() -> Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("seeq-demo-{}-{DEMO_SEED:x}", env!("CARGO_PKG_VERSION")));
+    if dir.join(CONFIG_FILE).is_file() {
+        return Ok(dir);
+    }
+    // Write next to it and rename, so concurrent starts never see a half-written checkpoint.
+    let staging = dir.with_extension(format!("partial-{}", std::process::id()));
+    write_demo_checkpoint(&staging)?;
+    match std::fs::rename(&staging, &dir) {
+        Ok(()) => Ok(dir),
+        Err(_) if dir.join(CONFIG_FILE).is_file() => {
+            let _ = std::fs::remove_dir_all(&staging);
+            Ok(dir)
+        }
+        Err(e) => Err(Error::io(format!("moving the demo checkpoint into {}", dir.display()), e)),
+    }
+}

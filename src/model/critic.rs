@@ -1,0 +1,445 @@
+//! The SeeQ critic on batches of observations from different robots: one prefix pass (images + task
+//! [+ subtask + "\n"]), batched greedy subtask decoding on the prefix cache, and one batched suffix pass that
+//! scores every robot's candidates against its cached prefix.
+
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+use super::config::CheckpointConfig;
+use super::gemma::{Gemma, KvCache};
+use super::layout::{Layout, RowTokens, Token};
+use super::siglip::VisionTower;
+
+/// Token ids the critic itself needs (the tokenizer lives in `preprocess`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SpecialTokens {
+    pub pad: u32,
+    pub eos: u32,
+    /// The "\n" that terminates a subtask.
+    pub newline: u32,
+}
+
+/// Normalized action candidates of one observation.
+#[derive(Debug, Clone)]
+pub struct Candidates {
+    /// [N, steps, action_dim] in the model's normalized action space.
+    pub actions: Tensor,
+    /// Leading steps that are real; the rest are masked (SPEC §3). 1..=steps.
+    pub valid_steps: usize,
+}
+
+/// One observation, already preprocessed and tokenized.
+#[derive(Debug, Clone)]
+pub struct CriticInput {
+    /// One entry per camera in `seeq.camera_names` order: [3, size, size] in [-1, 1], or None if missing.
+    pub images: Vec<Option<Tensor>>,
+    /// `[BOS] + enc(task + " ")`.
+    pub task_ids: Vec<u32>,
+    /// `enc(subtask)` without the trailing "\n"; None to decode it.
+    pub subtask_ids: Option<Vec<u32>>,
+    /// Candidates to score; None for a decode-only request.
+    pub candidates: Option<Candidates>,
+}
+
+/// What the critic answers for one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CriticOutput {
+    pub subtask_ids: Vec<u32>,
+    pub subtask_decoded: bool,
+    pub q_values: Option<Vec<f32>>,
+}
+
+/// The state after the prefix pass: the KV cache of every row and, for rows whose subtask is still to be
+/// decoded, the hidden state that predicts its first token.
+pub struct Prefix {
+    cache: KvCache,
+    hidden: Tensor,
+    /// Valid prefix tokens per row (images + text).
+    lens: Vec<usize>,
+    /// Per row: Some(ids) when the subtask is known (given, or decoded and appended with its "\n").
+    subtasks: Vec<Option<Vec<u32>>>,
+    decoded: Vec<bool>,
+}
+
+impl Prefix {
+    /// Final-normed hidden states of row `row`'s prefix tokens [len, hidden], as computed by the prefix
+    /// pass (images of present cameras, then the text).
+    pub fn hidden_states(&self, row: usize) -> Result<Tensor> {
+        let valid: Vec<u32> = (0..self.lens[row] as u32).collect();
+        let idx = Tensor::new(valid.as_slice(), self.hidden.device())?;
+        self.hidden.i(row)?.index_select(&idx, 0)
+    }
+
+    pub fn subtask(&self, row: usize) -> Option<&[u32]> {
+        self.subtasks[row].as_deref()
+    }
+}
+
+/// SeeQ heads on top of PaliGemma.
+#[derive(Debug, Clone)]
+struct Heads {
+    action_proj: Linear,
+    value_token: Tensor,
+    q_head: Linear,
+}
+
+/// The SeeQ critic.
+#[derive(Debug, Clone)]
+pub struct Critic {
+    vision: VisionTower,
+    gemma: Gemma,
+    heads: Heads,
+    tokens: SpecialTokens,
+    cfg: CheckpointConfig,
+    device: Device,
+    dtype: DType,
+}
+
+/// Where the PaliGemma tensors live inside a checkpoint (hub layout or transformers 5 layout).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TensorPrefixes {
+    pub vision: String,
+    pub projector: String,
+    pub text: String,
+}
+
+impl TensorPrefixes {
+    const VISION: [&'static str; 4] =
+        ["vision_tower.vision_model", "model.vision_tower.vision_model", "vision_tower", "model.vision_tower"];
+    const PROJECTOR: [&'static str; 2] = ["multi_modal_projector.linear", "model.multi_modal_projector.linear"];
+    const TEXT: [&'static str; 3] = ["language_model.model", "model.language_model", "language_model"];
+
+    /// The hub layout, which this project writes.
+    pub fn hub() -> Self {
+        Self { vision: Self::VISION[0].into(), projector: Self::PROJECTOR[0].into(), text: Self::TEXT[0].into() }
+    }
+
+    /// Finds the layout from the tensor names present; None names the part that was not found.
+    pub fn detect(has: impl Fn(&str) -> bool) -> std::result::Result<Self, String> {
+        let find = |candidates: &[&str], probe: &str, what: &str| {
+            candidates.iter().find(|p| has(&format!("{p}.{probe}"))).map(|p| p.to_string()).ok_or_else(|| {
+                format!(
+                    "no {what} tensors: looked for {}",
+                    candidates.iter().map(|p| format!("{p}.{probe}")).collect::<Vec<_>>().join(", ")
+                )
+            })
+        };
+        Ok(Self {
+            vision: find(&Self::VISION, "embeddings.patch_embedding.weight", "SigLIP vision tower")?,
+            projector: find(&Self::PROJECTOR, "weight", "multi-modal projector")?,
+            text: find(&Self::TEXT, "embed_tokens.weight", "Gemma language model")?,
+        })
+    }
+}
+
+impl Critic {
+    /// Builds the critic from a VarBuilder over the checkpoint's tensors.
+    pub fn load(
+        vb: VarBuilder,
+        prefixes: &TensorPrefixes,
+        cfg: &CheckpointConfig,
+        tokens: SpecialTokens,
+    ) -> Result<Self> {
+        let hidden = cfg.hidden_size();
+        let vision =
+            VisionTower::load(vb.pp(&prefixes.vision), vb.pp(&prefixes.projector), &cfg.vision_config, hidden)?;
+        let gemma = Gemma::load(vb.pp(&prefixes.text), &cfg.text_config)?;
+        let hv = vb.pp("seeq");
+        let heads = Heads {
+            action_proj: candle_nn::linear(cfg.seeq.action_dim, hidden, hv.pp("action_proj"))?,
+            value_token: hv.get(hidden, "value_token")?,
+            q_head: candle_nn::linear(hidden, 1, hv.pp("q_head"))?,
+        };
+        Ok(Self { vision, gemma, heads, tokens, cfg: cfg.clone(), device: vb.device().clone(), dtype: vb.dtype() })
+    }
+
+    pub fn config(&self) -> &CheckpointConfig {
+        &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    pub fn special_tokens(&self) -> SpecialTokens {
+        self.tokens
+    }
+
+    /// Image features [n, tokens_per_image, hidden] for pixels [n, 3, size, size] in [-1, 1].
+    pub fn image_features(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.vision.forward(&pixels.to_dtype(self.dtype)?)
+    }
+
+    /// Decodes (where needed) and scores a batch of observations: one prefix pass, batched decode steps,
+    /// one suffix pass.
+    pub fn run(&self, batch: &[CriticInput]) -> Result<Vec<CriticOutput>> {
+        let mut prefix = self.prefill(batch)?;
+        self.decode(&mut prefix)?;
+        let candidates: Vec<Option<&Candidates>> = batch.iter().map(|b| b.candidates.as_ref()).collect();
+        let q = self.score(&prefix, &candidates)?;
+        Ok(q.into_iter()
+            .enumerate()
+            .map(|(row, q_values)| CriticOutput {
+                subtask_ids: prefix.subtasks[row].clone().unwrap_or_default(),
+                subtask_decoded: prefix.decoded[row],
+                q_values,
+            })
+            .collect())
+    }
+
+    /// The prefix pass. Rows with a subtask get images + task + subtask + "\n"; rows without get images +
+    /// task, to be continued by [`Critic::decode`].
+    pub fn prefill(&self, batch: &[CriticInput]) -> Result<Prefix> {
+        let cameras = self.cfg.seeq.camera_names.len();
+        // All robots' images in one vision pass.
+        let present: Vec<&Tensor> = batch.iter().flat_map(|b| b.images.iter().flatten()).collect();
+        let features = if present.is_empty() {
+            None
+        } else {
+            Some(self.image_features(&Tensor::stack(&present, 0)?.to_device(&self.device)?)?)
+        };
+        // All robots' text in one embedding lookup.
+        let texts: Vec<Vec<u32>> = batch
+            .iter()
+            .map(|b| match &b.subtask_ids {
+                Some(s) => b.task_ids.iter().chain(s).copied().chain([self.tokens.newline]).collect(),
+                None => b.task_ids.clone(),
+            })
+            .collect();
+        let all_ids: Vec<u32> = texts.iter().flatten().copied().collect();
+        let text_embeds = self.gemma.embed_text(&Tensor::new(all_ids.as_slice(), &self.device)?)?;
+
+        let mut rows = Vec::with_capacity(batch.len());
+        let mut flags = Vec::with_capacity(batch.len());
+        let (mut image_index, mut text_offset) = (0, 0);
+        for (input, text) in batch.iter().zip(&texts) {
+            if input.images.len() != cameras {
+                candle_core::bail!(
+                    "critic input has {} image slots, the model has {cameras} cameras",
+                    input.images.len()
+                );
+            }
+            let mut parts = Vec::new();
+            for _ in input.images.iter().flatten() {
+                parts.push(features.as_ref().expect("present images have features").i(image_index)?);
+                image_index += 1;
+            }
+            parts.push(text_embeds.narrow(0, text_offset, text.len())?);
+            text_offset += text.len();
+            let bidirectional =
+                parts[..parts.len() - 1].iter().map(|p| p.dim(0)).sum::<Result<usize>>()? + input.task_ids.len();
+            let mut row_flags = vec![Token::BIDIRECTIONAL; bidirectional];
+            row_flags.resize(bidirectional + text.len() - input.task_ids.len(), Token::CAUSAL);
+            rows.push(Tensor::cat(&parts, 0)?);
+            flags.push(RowTokens::single(row_flags));
+        }
+        let empty = self.gemma.empty_cache(batch.len());
+        let (hidden, cache) = self.forward_rows(&rows, &flags, &empty)?;
+        Ok(Prefix {
+            cache,
+            hidden,
+            lens: rows.iter().map(|r| r.dim(0)).collect::<Result<_>>()?,
+            subtasks: batch.iter().map(|b| b.subtask_ids.clone()).collect(),
+            decoded: vec![false; batch.len()],
+        })
+    }
+
+    /// Greedy decoding of every row that has no subtask yet, all rows stepping together. The first token is
+    /// read at the last task token; decoding stops at "\n", at EOS, or after `max_subtask_tokens`, and the
+    /// "\n" is then appended to the cache so the row is ready to score.
+    pub fn decode(&self, prefix: &mut Prefix) -> Result<()> {
+        enum Row {
+            Idle,
+            Next(u32),
+            Closing,
+        }
+        let batch = prefix.subtasks.len();
+        let pending: Vec<usize> = (0..batch).filter(|&r| prefix.subtasks[r].is_none()).collect();
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let last: Vec<Tensor> =
+            pending.iter().map(|&r| prefix.hidden.i((r, prefix.lens[r] - 1))).collect::<Result<_>>()?;
+        let first = self.greedy(&Tensor::stack(&last, 0)?)?;
+        let mut state: Vec<Row> = (0..batch).map(|_| Row::Idle).collect();
+        let mut generated: Vec<Vec<u32>> = vec![Vec::new(); batch];
+        for (&r, tok) in pending.iter().zip(first) {
+            state[r] = Row::Next(tok);
+        }
+        let max = self.cfg.seeq.max_subtask_tokens;
+        loop {
+            let mut feed = vec![None; batch];
+            let mut wants_logits = Vec::new();
+            for r in 0..batch {
+                match state[r] {
+                    Row::Idle => {}
+                    Row::Closing => {
+                        feed[r] = Some(self.tokens.newline);
+                        state[r] = Row::Idle;
+                    }
+                    Row::Next(tok) if tok == self.tokens.newline || tok == self.tokens.eos => {
+                        feed[r] = Some(self.tokens.newline);
+                        state[r] = Row::Idle;
+                    }
+                    Row::Next(tok) => {
+                        generated[r].push(tok);
+                        feed[r] = Some(tok);
+                        if generated[r].len() >= max {
+                            state[r] = Row::Closing;
+                        } else {
+                            wants_logits.push(r);
+                        }
+                    }
+                }
+            }
+            if feed.iter().all(Option::is_none) {
+                break;
+            }
+            let ids: Vec<u32> = feed.iter().map(|f| f.unwrap_or(self.tokens.pad)).collect();
+            let embeds = self.gemma.embed_text(&Tensor::new(ids.as_slice(), &self.device)?)?.unsqueeze(1)?;
+            let flags: Vec<RowTokens> =
+                feed.iter().map(|f| RowTokens::single(vec![Token { ar: true, valid: f.is_some() }])).collect();
+            let layout = Layout::build(prefix.cache.valid(), &flags).map_err(candle_core::Error::wrap)?;
+            let (hidden, cache) = self.forward_layout(&embeds, &layout, &prefix.cache)?;
+            prefix.cache = cache;
+            if !wants_logits.is_empty() {
+                let idx =
+                    Tensor::new(wants_logits.iter().map(|&r| r as u32).collect::<Vec<_>>().as_slice(), &self.device)?;
+                let next = self.greedy(&hidden.squeeze(1)?.index_select(&idx, 0)?)?;
+                for (&r, tok) in wants_logits.iter().zip(next) {
+                    state[r] = Row::Next(tok);
+                }
+            }
+        }
+        for r in pending {
+            prefix.subtasks[r] = Some(std::mem::take(&mut generated[r]));
+            prefix.decoded[r] = true;
+        }
+        Ok(())
+    }
+
+    /// Scores every row's candidates in one suffix pass against the prefix cache. Each candidate is one
+    /// segment `[valid action tokens][CLS]`; the segments of all candidates of all robots run together.
+    pub fn score(&self, prefix: &Prefix, candidates: &[Option<&Candidates>]) -> Result<Vec<Option<Vec<f32>>>> {
+        if candidates.len() != prefix.subtasks.len() {
+            candle_core::bail!("{} candidate sets for a prefix of {} rows", candidates.len(), prefix.subtasks.len());
+        }
+        if candidates.iter().all(Option::is_none) {
+            return Ok(vec![None; candidates.len()]);
+        }
+        if let Some(row) = (0..candidates.len()).find(|&r| candidates[r].is_some() && prefix.subtasks[r].is_none()) {
+            candle_core::bail!("row {row} has candidates but no subtask: decode before scoring");
+        }
+        let cls = self.heads.value_token.reshape((1, 1, ()))?;
+        let mut rows = Vec::with_capacity(candidates.len());
+        let mut flags = Vec::with_capacity(candidates.len());
+        for c in candidates {
+            let Some(c) = c else {
+                rows.push(Tensor::zeros((0, self.cfg.hidden_size()), self.dtype, &self.device)?);
+                flags.push(RowTokens::default());
+                continue;
+            };
+            let (n, steps, _) = c.actions.dims3()?;
+            if c.valid_steps == 0 || c.valid_steps > steps {
+                candle_core::bail!("valid_steps {} outside 1..={steps}", c.valid_steps);
+            }
+            let actions = c.actions.narrow(1, 0, c.valid_steps)?.to_device(&self.device)?.to_dtype(self.dtype)?;
+            let tokens = self.heads.action_proj.forward(&actions)?;
+            let segment = Tensor::cat(&[tokens, cls.broadcast_as((n, 1, self.cfg.hidden_size()))?], 1)?;
+            rows.push(segment.reshape((n * (c.valid_steps + 1), ()))?);
+            let mut seg = vec![Token::BIDIRECTIONAL; c.valid_steps + 1];
+            seg[0] = Token::CAUSAL;
+            seg[c.valid_steps] = Token::CAUSAL;
+            flags.push(RowTokens { segments: vec![seg; n] });
+        }
+        let layout = self.layout(&prefix.cache, &flags)?;
+        let embeds = self.pad_rows(&rows, layout.new_len)?;
+        let (hidden, _) = self.forward_layout(&embeds, &layout, &prefix.cache)?;
+        // Gather every candidate's CLS hidden state, then one q_head call.
+        let mut cls_index = Vec::new();
+        for (row, c) in candidates.iter().enumerate() {
+            if let Some(c) = c {
+                cls_index.extend(
+                    layout.segment_starts[row].iter().map(|s| (row * layout.new_len + s + c.valid_steps) as u32),
+                );
+            }
+        }
+        let flat = hidden.reshape(((), self.cfg.hidden_size()))?;
+        let cls_hidden = flat.index_select(&Tensor::new(cls_index.as_slice(), &self.device)?, 0)?;
+        let q: Vec<f32> =
+            self.heads.q_head.forward(&cls_hidden)?.squeeze(D::Minus1)?.to_dtype(DType::F32)?.to_vec1()?;
+        let mut q = q.into_iter();
+        Ok(candidates.iter().map(|c| c.map(|c| q.by_ref().take(c.actions.dim(0).unwrap_or(0)).collect())).collect())
+    }
+
+    /// Scores each candidate of one observation with its own full forward pass over the whole sequence
+    /// (missing cameras and masked steps kept in place as invalid tokens), with no cache and no sharing.
+    /// N times the cost of [`Critic::score`]: it is the literal SPEC §2 formulation that the shared-prefix
+    /// path is verified against.
+    pub fn score_unshared(&self, input: &CriticInput) -> Result<Vec<f32>> {
+        let (Some(subtask), Some(c)) = (&input.subtask_ids, &input.candidates) else {
+            candle_core::bail!("score_unshared needs a subtask and candidates");
+        };
+        let hidden = self.cfg.hidden_size();
+        let per_image = self.cfg.vision_config.tokens_per_image();
+        let (n, steps, _) = c.actions.dims3()?;
+        let mut parts = Vec::new();
+        let mut flags = Vec::new();
+        for image in &input.images {
+            match image {
+                Some(pixels) => {
+                    parts.push(self.image_features(&pixels.unsqueeze(0)?)?.squeeze(0)?);
+                    flags.extend(vec![Token::BIDIRECTIONAL; per_image]);
+                }
+                None => {
+                    parts.push(Tensor::zeros((per_image, hidden), self.dtype, &self.device)?);
+                    flags.extend(vec![Token::MASKED; per_image]);
+                }
+            }
+        }
+        let text: Vec<u32> = input.task_ids.iter().chain(subtask).copied().chain([self.tokens.newline]).collect();
+        parts.push(self.gemma.embed_text(&Tensor::new(text.as_slice(), &self.device)?)?);
+        flags.extend(vec![Token::BIDIRECTIONAL; input.task_ids.len()]);
+        flags.extend(vec![Token::CAUSAL; text.len() - input.task_ids.len()]);
+        flags.extend((0..steps).map(|s| Token { ar: s == 0, valid: s < c.valid_steps }));
+        flags.push(Token::CAUSAL);
+        let shared = Tensor::cat(&parts, 0)?;
+        let actions = self.heads.action_proj.forward(&c.actions.to_device(&self.device)?.to_dtype(self.dtype)?)?;
+        let cls = self.heads.value_token.unsqueeze(0)?;
+        let rows: Vec<Tensor> =
+            (0..n).map(|i| Tensor::cat(&[&shared, &actions.i(i)?, &cls], 0)).collect::<Result<_>>()?;
+        let empty = self.gemma.empty_cache(n);
+        let (out, _) = self.forward_rows(&rows, &vec![RowTokens::single(flags.clone()); n], &empty)?;
+        let cls_hidden = out.i((.., flags.len() - 1))?;
+        self.heads.q_head.forward(&cls_hidden)?.squeeze(D::Minus1)?.to_dtype(DType::F32)?.to_vec1()
+    }
+
+    fn greedy(&self, hidden: &Tensor) -> Result<Vec<u32>> {
+        self.gemma.logits(hidden)?.argmax(D::Minus1)?.to_vec1()
+    }
+
+    fn layout(&self, cache: &KvCache, rows: &[RowTokens]) -> Result<Layout> {
+        Layout::build(cache.valid(), rows).map_err(candle_core::Error::wrap)
+    }
+
+    fn pad_rows(&self, rows: &[Tensor], len: usize) -> Result<Tensor> {
+        let padded = rows.iter().map(|r| r.pad_with_zeros(0, 0, len - r.dim(0)?)).collect::<Result<Vec<_>>>()?;
+        Tensor::stack(&padded, 0)
+    }
+
+    fn forward_rows(&self, rows: &[Tensor], flags: &[RowTokens], cache: &KvCache) -> Result<(Tensor, KvCache)> {
+        let layout = self.layout(cache, flags)?;
+        let embeds = self.pad_rows(rows, layout.new_len)?;
+        self.forward_layout(&embeds, &layout, cache)
+    }
+
+    fn forward_layout(&self, embeds: &Tensor, layout: &Layout, cache: &KvCache) -> Result<(Tensor, KvCache)> {
+        let mask = layout.mask_tensor(&self.device)?;
+        let positions = layout.positions_tensor(&self.device)?;
+        self.gemma.forward(&embeds.to_dtype(self.dtype)?, &positions, &mask, cache, &layout.new_valid)
+    }
+}

@@ -1,0 +1,232 @@
+//! Gemma decoder with explicit per-token positions, an explicit attention mask and a KV cache that
+//! several suffixes can read at once (transformers' `GemmaModel` semantics, bias-free projections,
+//! GeGLU with tanh-GELU, RMSNorm by (1 + w), rotate-half RoPE, tied LM head).
+
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder};
+
+use super::config::TextConfig;
+use super::ops;
+
+/// Gemma RMSNorm: x / rms(x) * (1 + w). The (1 + w) is formed once at load.
+#[derive(Debug, Clone)]
+pub struct GemmaRmsNorm {
+    shifted_weight: Tensor,
+    eps: f64,
+}
+
+impl GemmaRmsNorm {
+    pub fn load(vb: VarBuilder, size: usize, eps: f64) -> Result<Self> {
+        let weight = vb.get(size, "weight")?;
+        Ok(Self { shifted_weight: (weight + 1.0)?, eps })
+    }
+}
+
+impl Module for GemmaRmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::rms_norm(x, &self.shifted_weight, self.eps)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+        let (h, m) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Self {
+            gate_proj: candle_nn::linear_no_bias(h, m, vb.pp("gate_proj"))?,
+            up_proj: candle_nn::linear_no_bias(h, m, vb.pp("up_proj"))?,
+            down_proj: candle_nn::linear_no_bias(m, h, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let gate = self.gate_proj.forward(x)?.gelu()?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+        let (h, hd) = (cfg.hidden_size, cfg.head_dim);
+        let (heads, kv_heads) = (cfg.num_attention_heads, cfg.num_key_value_heads);
+        Ok(Self {
+            q_proj: candle_nn::linear_no_bias(h, heads * hd, vb.pp("q_proj"))?,
+            k_proj: candle_nn::linear_no_bias(h, kv_heads * hd, vb.pp("k_proj"))?,
+            v_proj: candle_nn::linear_no_bias(h, kv_heads * hd, vb.pp("v_proj"))?,
+            o_proj: candle_nn::linear_no_bias(heads * hd, h, vb.pp("o_proj"))?,
+            heads,
+            kv_heads,
+            head_dim: hd,
+        })
+    }
+
+    /// Returns the output and this layer's keys/values for context + new tokens.
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &(Tensor, Tensor),
+        mask: &Tensor,
+        past: Option<&LayerKv>,
+    ) -> Result<(Tensor, LayerKv)> {
+        let (b, t, _) = x.dims3()?;
+        let split = |y: Tensor, n: usize| y.reshape((b, t, n, self.head_dim))?.transpose(1, 2);
+        let q = split(self.q_proj.forward(x)?, self.heads)?;
+        let k = split(self.k_proj.forward(x)?, self.kv_heads)?;
+        let v = split(self.v_proj.forward(x)?, self.kv_heads)?.contiguous()?;
+        let q = ops::apply_rope(&q, &rope.0, &rope.1)?;
+        let k = ops::apply_rope(&k, &rope.0, &rope.1)?;
+        let (k, v) = match past {
+            Some(p) => (Tensor::cat(&[&p.k, &k], 2)?, Tensor::cat(&[&p.v, &v], 2)?),
+            None => (k, v),
+        };
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let out = ops::attention(&q, &k, &v, scale, Some(mask))?;
+        let out = out.transpose(1, 2)?.reshape((b, t, self.heads * self.head_dim))?;
+        Ok((self.o_proj.forward(&out)?, LayerKv { k, v }))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    input_layernorm: GemmaRmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: GemmaRmsNorm,
+    mlp: Mlp,
+}
+
+/// One layer's cached keys and values, [batch, kv_heads, columns, head_dim].
+#[derive(Debug, Clone)]
+pub struct LayerKv {
+    pub k: Tensor,
+    pub v: Tensor,
+}
+
+/// Keys and values of every layer for a batch of rows, with the validity of each column per row.
+///
+/// Columns are padding wherever a row is shorter than the longest one, or where a row stopped decoding
+/// while others went on; such columns are invalid and hidden by the mask, so a row's result does not depend
+/// on what else shares its batch.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    layers: Vec<LayerKv>,
+    valid: Vec<Vec<bool>>,
+}
+
+impl KvCache {
+    /// Column validity per row.
+    pub fn valid(&self) -> &[Vec<bool>] {
+        &self.valid
+    }
+
+    pub fn batch(&self) -> usize {
+        self.valid.len()
+    }
+
+    /// Number of valid columns of a row: the position the row's next token takes.
+    pub fn row_len(&self, row: usize) -> usize {
+        self.valid[row].iter().filter(|v| **v).count()
+    }
+}
+
+/// The Gemma language model.
+#[derive(Debug, Clone)]
+pub struct Gemma {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: GemmaRmsNorm,
+    lm_head: Linear,
+    cfg: TextConfig,
+}
+
+impl Gemma {
+    /// `vb` points at the decoder root (the one holding `embed_tokens`, `layers`, `norm`).
+    pub fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+        let embed_tokens = candle_nn::embedding(cfg.vocab_size, cfg.hidden_size, vb.pp("embed_tokens"))?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| {
+                let vb = vb.pp(format!("layers.{i}"));
+                Ok(DecoderLayer {
+                    input_layernorm: GemmaRmsNorm::load(vb.pp("input_layernorm"), cfg.hidden_size, cfg.rms_norm_eps)?,
+                    self_attn: Attention::load(vb.pp("self_attn"), cfg)?,
+                    post_attention_layernorm: GemmaRmsNorm::load(
+                        vb.pp("post_attention_layernorm"),
+                        cfg.hidden_size,
+                        cfg.rms_norm_eps,
+                    )?,
+                    mlp: Mlp::load(vb.pp("mlp"), cfg)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let norm = GemmaRmsNorm::load(vb.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps)?;
+        let lm_head = Linear::new(embed_tokens.embeddings().clone(), None);
+        Ok(Self { embed_tokens, layers, norm, lm_head, cfg: cfg.clone() })
+    }
+
+    /// Text embeddings, scaled by sqrt(hidden) as Gemma does for text (and only for text).
+    pub fn embed_text(&self, ids: &Tensor) -> Result<Tensor> {
+        let emb = self.embed_tokens.forward(ids)?;
+        emb * (self.cfg.hidden_size as f64).sqrt()
+    }
+
+    /// Logits of the tied LM head for final-normed hidden states [.., hidden].
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(hidden)
+    }
+
+    /// An empty cache for `batch` rows.
+    pub fn empty_cache(&self, batch: usize) -> KvCache {
+        KvCache { layers: Vec::new(), valid: vec![Vec::new(); batch] }
+    }
+
+    /// Runs new tokens `embeds` [b, t, hidden] on top of `cache`, with `positions` [b, t] (f32) and an
+    /// additive `mask` [b, 1, t, cache columns + t]. Returns the final-normed hidden states and the cache
+    /// extended by the new columns (`new_valid` gives their validity); callers that only read the cache
+    /// (scoring suffixes) drop the extension.
+    pub fn forward(
+        &self,
+        embeds: &Tensor,
+        positions: &Tensor,
+        mask: &Tensor,
+        cache: &KvCache,
+        new_valid: &[Vec<bool>],
+    ) -> Result<(Tensor, KvCache)> {
+        let rope = ops::rope_tables(positions, self.cfg.head_dim, self.cfg.rope_theta(), embeds.dtype())?;
+        let mask = mask.to_dtype(DType::F32)?;
+        let mut x = embeds.clone();
+        let mut layers = Vec::with_capacity(self.layers.len());
+        for (i, layer) in self.layers.iter().enumerate() {
+            let h = layer.input_layernorm.forward(&x)?;
+            let (h, kv) = layer.self_attn.forward(&h, &rope, &mask, cache.layers.get(i))?;
+            x = (x + h)?;
+            let h = layer.mlp.forward(&layer.post_attention_layernorm.forward(&x)?)?;
+            x = (x + h)?;
+            layers.push(kv);
+        }
+        let valid =
+            cache.valid.iter().zip(new_valid).map(|(old, new)| old.iter().chain(new).copied().collect()).collect();
+        Ok((self.norm.forward(&x)?, KvCache { layers, valid }))
+    }
+
+    pub fn config(&self) -> &TextConfig {
+        &self.cfg
+    }
+}

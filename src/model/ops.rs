@@ -1,0 +1,47 @@
+//! Small numerical building blocks shared by the vision tower and the decoder.
+
+use candle_core::{DType, Result, Tensor, D};
+
+/// Scaled dot-product attention with grouped key/value heads.
+///
+/// `q` is [b, heads, t, d]; `k` and `v` are [b, kv_heads, l, d] with `heads` a multiple of `kv_heads`
+/// (query head h reads kv head h / (heads / kv_heads), as transformers' `repeat_kv` does). Grouping the
+/// query heads of one kv head into the row dimension avoids materialising repeated keys, which matters for
+/// Gemma-2B's single kv head. `mask` is additive and broadcast to [b, heads, t, l]. The softmax runs in f32.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
+    let (b, heads, t, d) = q.dims4()?;
+    let (_, kv_heads, l, _) = k.dims4()?;
+    let group = heads / kv_heads;
+    let q = q.contiguous()?.reshape((b, kv_heads, group * t, d))?;
+    let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?.reshape((b, heads, t, l))?;
+    let scores = scores.to_dtype(DType::F32)?;
+    let scores = match mask {
+        Some(m) => scores.broadcast_add(m)?,
+        None => scores,
+    };
+    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    let probs = probs.reshape((b, kv_heads, group * t, l))?;
+    probs.matmul(&v.contiguous()?)?.reshape((b, heads, t, d))
+}
+
+/// RoPE cos/sin tables [b, t, head_dim / 2] for explicit per-token positions [b, t] (f32).
+///
+/// Computed on the fly (a handful of flops per token) so positions are unbounded and may differ per row.
+pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64, dtype: DType) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / theta.powf(2.0 * i as f64 / head_dim as f64) as f32).collect();
+    let inv_freq = Tensor::from_vec(inv_freq, (1, 1, half), positions.device())?;
+    let freqs = positions.unsqueeze(D::Minus1)?.broadcast_mul(&inv_freq)?;
+    Ok((freqs.cos()?.to_dtype(dtype)?.contiguous()?, freqs.sin()?.to_dtype(dtype)?.contiguous()?))
+}
+
+/// Applies rotate-half RoPE (transformers' and openpi's convention) to [b, heads, t, head_dim].
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin)
+}
+
+/// Gemma's RMSNorm multiplies by (1 + weight); the weight is stored as in the checkpoint and shifted once
+/// at load (see `GemmaRmsNorm`).
+pub fn rms_norm(x: &Tensor, shifted_weight: &Tensor, eps: f64) -> Result<Tensor> {
+    candle_nn::ops::rms_norm(&x.contiguous()?, shifted_weight, eps as f32)
+}

@@ -1,0 +1,113 @@
+//! Shared helpers for the integration tests: the committed parity fixture (made by
+//! `tests/fixtures/make_parity_fixture.py` with HF transformers) and numeric comparisons.
+
+#![allow(dead_code)] // each test binary uses a different subset
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use seeq::checkpoint::{LoadedCritic, Precision};
+use seeq::model::CriticInput;
+use seeq::preprocess::{ImageData, RawCandidates, RawObservation};
+use serde::Deserialize;
+
+pub fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity")
+}
+
+pub fn fixture_checkpoint() -> PathBuf {
+    fixture_dir().join("checkpoint")
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Case {
+    pub task: String,
+    pub subtask: Option<String>,
+    pub embodiment: String,
+    pub cameras: Vec<String>,
+    pub valid_steps: usize,
+    pub normalized: bool,
+    pub decoded_subtask_text: Option<String>,
+}
+
+pub struct Fixture {
+    pub critic: LoadedCritic,
+    pub cases: Vec<(String, Case)>,
+    pub expected: HashMap<String, Tensor>,
+}
+
+impl Fixture {
+    pub fn load() -> Self {
+        let critic = LoadedCritic::load(fixture_checkpoint().to_str().unwrap(), &Device::Cpu, Precision::F32)
+            .expect("fixture checkpoint loads");
+        let text = std::fs::read_to_string(fixture_dir().join("cases.json")).unwrap();
+        let cases: std::collections::BTreeMap<String, Case> = serde_json::from_str(&text).unwrap();
+        let expected =
+            candle_core::safetensors::load(fixture_dir().join("expected.safetensors"), &Device::Cpu).unwrap();
+        Self { critic, cases: cases.into_iter().collect(), expected }
+    }
+
+    pub fn tensor(&self, key: &str) -> &Tensor {
+        self.expected.get(key).unwrap_or_else(|| panic!("fixture has no tensor {key}"))
+    }
+
+    pub fn has(&self, key: &str) -> bool {
+        self.expected.contains_key(key)
+    }
+
+    pub fn image_bytes(&self, name: &str, camera: &str) -> Vec<u8> {
+        self.tensor(&format!("{name}.image.{camera}")).flatten_all().unwrap().to_vec1::<u8>().unwrap()
+    }
+
+    pub fn candidate_values(&self, name: &str) -> (Vec<usize>, Vec<f32>) {
+        let t = self.tensor(&format!("{name}.candidates"));
+        (t.dims().to_vec(), t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+    }
+
+    /// The case as a robot would send it, through the preprocessor. `subtask_override` replaces the
+    /// case's subtask (Some(None) forces decoding).
+    pub fn input(&self, name: &str, case: &Case, subtask: Option<&str>) -> CriticInput {
+        let size = self.critic.config.vision_config.image_size as u32;
+        let images: Vec<(String, Vec<u8>)> =
+            case.cameras.iter().map(|c| (c.clone(), self.image_bytes(name, c))).collect();
+        let obs = RawObservation {
+            task: &case.task,
+            embodiment: &case.embodiment,
+            images: images
+                .iter()
+                .map(|(c, b)| (c.as_str(), ImageData::Raw { height: size, width: size, rgb8: b }))
+                .collect(),
+        };
+        let (dims, values) = self.candidate_values(name);
+        let raw = RawCandidates {
+            count: dims[0],
+            steps: dims[1],
+            dims: dims[2],
+            values: &values,
+            valid_steps: Some(case.valid_steps),
+            normalized: case.normalized,
+        };
+        self.critic.preprocessor.prepare(&obs, subtask, Some(&raw)).expect("fixture case is valid")
+    }
+}
+
+/// max |got - want| / max |want|: the error relative to the tensor's scale.
+pub fn relative_error(got: &Tensor, want: &Tensor) -> f32 {
+    assert_eq!(got.dims(), want.dims(), "shape mismatch");
+    let diff = (got - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    diff / scale.max(1e-12)
+}
+
+pub fn assert_close(what: &str, got: &Tensor, want: &Tensor, rtol: f32) -> f32 {
+    let err = relative_error(got, want);
+    println!("{what}: relative error {err:.3e}");
+    assert!(err <= rtol, "{what}: relative error {err:.3e} > {rtol:.0e}");
+    err
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}

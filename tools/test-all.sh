@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The whole test suite, as CI runs it: formatting, lints, every Rust test, and the Python tools' tests
+# (which drive the freshly built `seeq` binary). Installs the Python test dependencies into .venv-test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! command -v cargo >/dev/null 2>&1 && [ -f "$HOME/.cargo/env" ]; then
+  # shellcheck disable=SC1091
+  . "$HOME/.cargo/env"
+fi
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+echo "== cargo clippy"
+cargo clippy --all-targets --locked -- -D warnings
+echo "== cargo test"
+cargo test --all-targets --locked
+
+echo "== python tools tests"
+if [ ! -x .venv-test/bin/python ]; then
+  python3 -m venv .venv-test
+fi
+.venv-test/bin/pip install --quiet --disable-pip-version-check -r tools/requirements-test.txt
+SEEQ_BIN="$PWD/target/debug/seeq" .venv-test/bin/python -m pytest -q tools/tests
