@@ -4,6 +4,7 @@ use seeq::cli::{Cli, Command};
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
     match Cli::parse().command {
@@ -11,6 +12,17 @@ fn main() -> anyhow::Result<()> {
             let cfg = seeq::demo::write_random_checkpoint(&out, preset, seed)?;
             let params = seeq::model::manifest::parameter_count(&cfg);
             tracing::info!(dir = %out.display(), ?preset, params, "wrote a random checkpoint (a DEMO model, not SeeQ-3B)");
+        }
+        Command::Serve { config, args } => {
+            let config = seeq::config::ServeConfig::load(args, config.as_deref())?;
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async {
+                seeq::server::metrics::install_exporter(config.metrics_addr)?;
+                tracing::info!(addr = %config.metrics_addr, "Prometheus metrics at GET /metrics");
+                let listener = tokio::net::TcpListener::bind(config.grpc_addr).await?;
+                let loader = seeq::server::checkpoint_loader(&config);
+                seeq::server::serve(config, listener, loader, seeq::server::shutdown_signal()).await
+            })?;
         }
         Command::Score { model, request } => {
             let loaded = model.load()?;

@@ -379,7 +379,7 @@ def build_plan(net_leaves: Mapping[str, LeafInfo], head_leaves: Mapping[str, Lea
     def blk(bp, i=None):
         return (V + "encoderblock/" + bp) if scanned_vision else f"{V}encoderblock_{i}/{bp}"
 
-    lead = () if not scanned_vision else None
+    lead: tuple[int, ...] = ()  # the depth axis of scanned blocks
     qk = s[blk("MultiHeadDotProductAttention_0/query/kernel", 0)]
     if scanned_vision:
         if len(qk) != 4:
@@ -578,10 +578,10 @@ class SafetensorsWriter:
             raise RuntimeError(f"internal: wrote {name}, expected {expected}")
         if k != self._cur:
             self._open(k)
-        data = np.ascontiguousarray(arr).tobytes()  # native order; little-endian is checked in convert()
-        if len(data) != self.sizes[name]:
-            raise RuntimeError(f"internal: {name} has {len(data)} bytes, planned {self.sizes[name]}")
-        self._fh.write(data)
+        data = np.ascontiguousarray(arr).reshape(-1).view(np.uint8)  # native order; little-endian checked in convert()
+        if data.size != self.sizes[name]:
+            raise RuntimeError(f"internal: {name} has {data.size} bytes, planned {self.sizes[name]}")
+        self._fh.write(data.data)
         self._pos += 1
 
     def finish(self) -> list[str]:

@@ -29,6 +29,14 @@ pub enum Command {
         #[arg(long, default_value_t = crate::demo::DEMO_SEED)]
         seed: u64,
     },
+    /// Serve the critic over gRPC (the built-in DEMO model unless --checkpoint is given).
+    Serve {
+        /// TOML config file (see config/seeq.toml); CLI flags and env vars override it.
+        #[arg(long, env = "SEEQ_CONFIG")]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        args: crate::config::ServeArgs,
+    },
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {
         #[command(flatten)]

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::LoadedCritic;
 use crate::error::{Error, InputError, Result};
+use crate::model::best_index;
 use crate::preprocess::{ImageData, RawCandidates, RawObservation};
 
 /// The request file.
@@ -33,11 +34,6 @@ pub struct ScoreOutput {
     pub subtask_decoded: bool,
     pub q_values: Vec<f32>,
     pub best_index: usize,
-}
-
-/// Index of the highest Q (the first one on ties).
-pub fn best_index(q: &[f32]) -> usize {
-    q.iter().enumerate().fold(0, |best, (i, v)| if *v > q[best] { i } else { best })
 }
 
 /// Flattens rectangular [N][steps][dims] candidates, or says where they are ragged.
@@ -111,12 +107,6 @@ pub fn run(loaded: &LoadedCritic, request_path: &Path) -> Result<ScoreOutput> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn best_index_takes_the_first_maximum() {
-        assert_eq!(best_index(&[0.1, 0.7, 0.7, -1.0]), 1);
-        assert_eq!(best_index(&[2.0]), 0);
-    }
 
     #[test]
     fn ragged_candidates_are_rejected_with_their_position() {

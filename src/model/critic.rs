@@ -49,6 +49,11 @@ pub struct CriticOutput {
     pub q_values: Option<Vec<f32>>,
 }
 
+/// Index of the highest Q-value (the first one on ties): the candidate to execute.
+pub fn best_index(q: &[f32]) -> usize {
+    q.iter().enumerate().fold(0, |best, (i, v)| if *v > q[best] { i } else { best })
+}
+
 /// The state after the prefix pass: the KV cache of every row and, for rows whose subtask is still to be
 /// decoded, the hidden state that predicts its first token.
 pub struct Prefix {
@@ -441,5 +446,14 @@ impl Critic {
         let mask = layout.mask_tensor(&self.device)?;
         let positions = layout.positions_tensor(&self.device)?;
         self.gemma.forward(&embeds.to_dtype(self.dtype)?, &positions, &mask, cache, &layout.new_valid)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn best_index_takes_the_first_maximum() {
+        assert_eq!(super::best_index(&[0.1, 0.7, 0.7, -1.0]), 1);
+        assert_eq!(super::best_index(&[2.0]), 0);
     }
 }

@@ -46,7 +46,7 @@ fn decode(bytes: &[u8]) -> Result<RgbImage, String> {
     match reader.format() {
         Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => {}
         Some(other) => return Err(format!("{other:?} images are not accepted; send JPEG, PNG or raw RGB8")),
-        None => return Err("not a JPEG or PNG image (unrecognised header)".into()),
+        None => return Err("unrecognised image header; send JPEG, PNG or raw RGB8".into()),
     }
     let mut limits = Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);

@@ -111,3 +111,28 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
+
+pub mod server;
+
+/// The fixture case as a ScoreCandidatesRequest with raw images.
+pub fn score_request(fx: &Fixture, name: &str, robot: &str) -> seeq::proto::v1::ScoreCandidatesRequest {
+    use seeq::proto::v1 as pb;
+    let (_, case) = fx.cases.iter().find(|(n, _)| n == name).unwrap();
+    let size = fx.critic.config.vision_config.image_size as u32;
+    let images = case
+        .cameras
+        .iter()
+        .map(|c| pb::Image {
+            camera: c.clone(),
+            data: Some(pb::image::Data::Raw(pb::RawImage { height: size, width: size, rgb8: fx.image_bytes(name, c) })),
+        })
+        .collect();
+    let (dims, values) = fx.candidate_values(name);
+    pb::ScoreCandidatesRequest {
+        observation: Some(pb::Observation { robot_id: robot.into(), task: case.task.clone(), embodiment: case.embodiment.clone(), images }),
+        subtask: case.subtask.clone(),
+        candidates: Some(pb::ActionCandidates { count: dims[0] as u32, steps: dims[1] as u32, dims: dims[2] as u32, values }),
+        valid_steps: Some(case.valid_steps as u32),
+        normalized: case.normalized,
+    }
+}

@@ -16,7 +16,6 @@ import io
 import json
 import math
 import os
-import shutil
 import struct
 import subprocess
 import sys
@@ -535,8 +534,9 @@ def test_sharded(converted_target, converted_sharded):
     assert sorted(p.name for p in out.glob("model*.safetensors")) == files
     assert not (out / "model.safetensors").exists()
     assert index["metadata"]["total_size"] == sum(v.nbytes for v in ref.values())
-    for f in files:
-        assert (out / f).stat().st_size < 100_000 + 20_000 or len([k for k, v in index["weight_map"].items() if v == f]) == 1
+    for f in files:  # at most 100 kB of tensors per shard, unless one tensor alone is larger
+        held = [k for k, v in index["weight_map"].items() if v == f]
+        assert len(held) == 1 or sum(ref[canonical(k)].nbytes for k in held) <= 100_000, (f, held)
     got, _ = load_checkpoint(out)
     assert set(got) == set(ref)
     for k in ref:
@@ -553,6 +553,53 @@ def test_bfloat16(converted_target, converted_bf16):
         r = ref[canonical(k)]
         np.testing.assert_array_equal(v, r.astype(v.dtype))  # round to nearest even (ml_dtypes)
         np.testing.assert_allclose(v.astype(np.float32), r, rtol=1e-2, atol=1e-6, err_msg=k)
+
+
+def _map(fn, tree):
+    return {k: _map(fn, v) if isinstance(v, dict) else fn(v) for k, v in tree.items()}
+
+
+def qkv_unscanned_variant(net: dict, d: dict) -> dict:
+    """The same network in the two other layouts openpi/big_vision can write: `qkv_einsum` (num_heads == num_kv_heads;
+    the kv heads repeated per query group, which computes the same attention) and an unscanned SigLIP
+    (`encoderblock_{i}`, no depth axis)."""
+    net = _deepcopy(net)
+    attn = net["PaliGemma"]["llm"]["layers"]["attn"]
+    q, kv = attn.pop("q_einsum")["w"], attn.pop("kv_einsum")["w"]  # [L, N, D, H], [L, 2, K, D, H]
+    group = d["N"] // d["K"]  # openpi: query head n uses kv head n // group ("B T (K G) H")
+    k, v = np.repeat(kv[:, 0], group, axis=1), np.repeat(kv[:, 1], group, axis=1)
+    attn["qkv_einsum"] = {"w": np.ascontiguousarray(np.stack([q, k, v], axis=1))}  # [L, 3, N, D, H]
+    tr = net["PaliGemma"]["img"]["Transformer"]
+    block = tr.pop("encoderblock")
+    for i in range(d["Lv"]):
+        tr[f"encoderblock_{i}"] = _map(lambda a, i=i: np.ascontiguousarray(a[i]), block)
+    return net
+
+
+@pytest.fixture(scope="session")
+def converted_variant(tiny) -> Path:
+    net = qkv_unscanned_variant(tiny.target_net, tiny.d)
+    repo = tiny.root / "variant"
+    save_orbax(repo / "params", {**tiny.critic, "target_q_network": net})
+    out = tiny.root / "out-variant"
+    args = convert_args(tiny, out)
+    args[args.index("--orbax") + 1] = repo
+    run_converter(*args)
+    return out
+
+
+def test_qkv_and_unscanned_layouts(tiny, converted_variant):
+    d = tiny.d
+    got, _ = load_checkpoint(converted_variant)
+    assert set(got) == set(tiny.hf)
+    group = d["N"] // d["K"]
+    for k, ref in tiny.hf.items():
+        if k.endswith(("self_attn.k_proj.weight", "self_attn.v_proj.weight")) and k.startswith("lm."):
+            ref = np.repeat(ref.reshape(d["K"], d["H"], d["D"]), group, axis=0).reshape(d["N"] * d["H"], d["D"])
+        np.testing.assert_array_equal(got[k], ref, err_msg=k)
+    cfg = json.loads((converted_variant / "config.json").read_text())
+    assert cfg["text_config"]["num_key_value_heads"] == d["N"]
+    assert cfg["vision_config"]["num_hidden_layers"] == d["Lv"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -609,10 +656,11 @@ def seeq_score(ckpt: Path, request: Path) -> dict:
 
 
 def test_rust_scores_converted_like_fixture(tiny, converted_target, converted_online, converted_sharded, converted_bf16,
-                                           requests):
+                                           converted_variant, requests):
     for req in requests:
         ref = seeq_score(FIXTURE, req)
-        for ckpt in (converted_target, converted_sharded):
+        # the qkv variant is multi-head attention with repeated kv heads: the same function, computed differently
+        for ckpt in (converted_target, converted_sharded, converted_variant):
             got = seeq_score(ckpt, req)
             assert len(got["q_values"]) == len(ref["q_values"]) > 0
             np.testing.assert_allclose(got["q_values"], ref["q_values"], rtol=0, atol=1e-5, err_msg=f"{ckpt.name} {req.name}")

@@ -1,0 +1,76 @@
+//! What one `score` costs on this machine: the prefix pass, the decode and the batched suffix, for the demo
+//! model and a medium PaliGemma-shaped model with random weights, alone and with 8 robots in a batch.
+//! Prints medians; run with `cargo bench --bench model [-- demo|medium|seeq3b ...]`.
+
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use seeq::checkpoint::{LoadedCritic, Precision};
+use seeq::demo::{write_random_checkpoint, Preset, DEMO_SEED};
+use seeq::model::{Candidates, CriticInput};
+
+fn median(mut v: Vec<Duration>) -> Duration {
+    v.sort();
+    v[v.len() / 2]
+}
+
+fn time(reps: usize, mut f: impl FnMut()) -> Duration {
+    f(); // warm-up
+    median(
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed()
+            })
+            .collect(),
+    )
+}
+
+fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> CriticInput {
+    let cfg = &loaded.config;
+    let size = cfg.vision_config.image_size;
+    let images = (0..cfg.seeq.camera_names.len())
+        .map(|c| Some(Tensor::rand(-1f32, 1f32, (3, size, size), &Device::Cpu).unwrap() * (0.5 + 0.1 * (robot + c) as f64)))
+        .map(|t| t.map(|t| t.unwrap()))
+        .collect();
+    let prompt = loaded.preprocessor.prompt();
+    let actions = Tensor::rand(-1f32, 1f32, (n, cfg.seeq.action_horizon, cfg.seeq.action_dim), &Device::Cpu).unwrap();
+    CriticInput {
+        images,
+        task_ids: prompt.task_ids("fold the towel and put it in the basket").unwrap(),
+        subtask_ids: subtask.then(|| prompt.subtask_ids("grasp the left corner").unwrap()),
+        candidates: Some(Candidates { actions, valid_steps: cfg.seeq.action_horizon / 2 }),
+    }
+}
+
+fn main() {
+    let presets: Vec<Preset> = match std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect::<Vec<_>>() {
+        names if names.is_empty() => vec![Preset::Demo, Preset::Medium],
+        names => names.iter().map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|medium|seeq3b")).collect(),
+    };
+    println!("{:<8} {:>8} {:>9} {:>14} {:>14} {:>16}", "model", "params", "robots", "score (given)", "decode+score", "per robot given");
+    for preset in presets {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();
+        let loaded = LoadedCritic::load(dir.path().to_str().unwrap(), &Device::Cpu, Precision::F32).unwrap();
+        let params = seeq::model::manifest::parameter_count(&cfg) as f64 / 1e6;
+        let reps = if preset == Preset::Demo { 9 } else { 3 };
+        for robots in [1usize, 8] {
+            let given: Vec<_> = (0..robots).map(|r| input(&loaded, r, true, 8)).collect();
+            let decode: Vec<_> = (0..robots).map(|r| input(&loaded, r, false, 8)).collect();
+            let t_given = time(reps, || drop(loaded.critic.run(&given).unwrap()));
+            let t_decode = time(reps, || drop(loaded.critic.run(&decode).unwrap()));
+            println!(
+                "{:<8} {:>7.1}M {:>9} {:>12.1}ms {:>12.1}ms {:>14.1}ms",
+                format!("{preset:?}"),
+                params,
+                robots,
+                t_given.as_secs_f64() * 1e3,
+                t_decode.as_secs_f64() * 1e3,
+                t_given.as_secs_f64() * 1e3 / robots as f64
+            );
+        }
+    }
+    println!("(N = 8 candidates of 60x14 actions, 30 valid steps, 3 cameras at 224x224; medians)");
+}

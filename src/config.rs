@@ -1,0 +1,144 @@
+//! `seeq serve` configuration. Every field is a TOML key in the `--config` file, a CLI flag and an env var;
+//! precedence is CLI > env > file > default. The field list below is the single source of all four.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use crate::checkpoint::{DeviceSpec, Precision};
+use crate::engine::EngineConfig;
+
+macro_rules! serve_config {
+    ($( $(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr, $env:literal; )*) => {
+        /// Serve options as given on the command line / environment, or in the config file (all optional).
+        #[derive(Debug, Clone, Default, clap::Args, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct ServeArgs {
+            $( $(#[doc = $doc])* #[arg(long, env = $env)] pub $name: Option<$ty>, )*
+        }
+
+        /// Resolved serve options.
+        #[derive(Debug, Clone, PartialEq, serde::Serialize)]
+        pub struct ServeConfig {
+            $( $(#[doc = $doc])* pub $name: $ty, )*
+        }
+
+        impl ServeArgs {
+            /// Values set here win over `lower`'s.
+            pub fn over(self, lower: ServeArgs) -> ServeArgs {
+                ServeArgs { $( $name: self.$name.or(lower.$name), )* }
+            }
+
+            /// Fills what is still unset with the defaults.
+            pub fn resolve(self) -> ServeConfig {
+                let defaults = ServeConfig::default();
+                ServeConfig { $( $name: self.$name.unwrap_or(defaults.$name), )* }
+            }
+        }
+
+        impl Default for ServeConfig {
+            fn default() -> Self {
+                ServeConfig { $( $name: $default, )* }
+            }
+        }
+    };
+}
+
+serve_config! {
+    /// gRPC listen address.
+    grpc_addr: SocketAddr = "0.0.0.0:50051".parse().unwrap(), "SEEQ_GRPC_ADDR";
+    /// Prometheus metrics listen address (GET /metrics).
+    metrics_addr: SocketAddr = "0.0.0.0:9464".parse().unwrap(), "SEEQ_METRICS_ADDR";
+    /// Checkpoint directory or hub repo id; empty = the built-in demo model.
+    checkpoint: String = String::new(), "SEEQ_CHECKPOINT";
+    /// cpu, cuda or cuda:N.
+    device: DeviceSpec = DeviceSpec::Cpu, "SEEQ_DEVICE";
+    /// Weight precision: f32, bf16 or f16 (the last two on CUDA).
+    dtype: Precision = Precision::F32, "SEEQ_DTYPE";
+    /// Most requests in one forward pass (1 disables batching).
+    max_batch_size: usize = EngineConfig::default().max_batch_size, "SEEQ_MAX_BATCH_SIZE";
+    /// Most tokens (prefixes + candidate suffixes) in one forward pass.
+    max_batch_tokens: usize = EngineConfig::default().max_batch_tokens, "SEEQ_MAX_BATCH_TOKENS";
+    /// How long the first request of a batch waits for others, in milliseconds.
+    max_batch_delay_ms: u64 = EngineConfig::default().max_batch_delay.as_millis() as u64, "SEEQ_MAX_BATCH_DELAY_MS";
+    /// Requests waiting beyond this get RESOURCE_EXHAUSTED at once.
+    max_queue: usize = EngineConfig::default().max_queue, "SEEQ_MAX_QUEUE";
+    /// Most candidates per ScoreCandidates call.
+    max_candidates: usize = crate::preprocess::DEFAULT_MAX_CANDIDATES, "SEEQ_MAX_CANDIDATES";
+    /// Largest request accepted, in bytes (INVALID_ARGUMENT above it).
+    max_request_bytes: usize = 16 << 20, "SEEQ_MAX_REQUEST_BYTES";
+    /// File of robot bearer tokens, one per line ('#' comments). Unset (and no SEEQ_ROBOT_TOKENS): no auth.
+    robot_tokens_file: PathBuf = PathBuf::new(), "SEEQ_ROBOT_TOKENS_FILE";
+    /// TLS certificate chain (PEM). Set with tls_key to serve gRPC over TLS.
+    tls_cert: PathBuf = PathBuf::new(), "SEEQ_TLS_CERT";
+    /// TLS private key (PEM).
+    tls_key: PathBuf = PathBuf::new(), "SEEQ_TLS_KEY";
+    /// Longest wait for in-flight requests on SIGTERM/SIGINT, in seconds.
+    drain_timeout_s: u64 = 30, "SEEQ_DRAIN_TIMEOUT_S";
+}
+
+/// Env var holding robot tokens directly (comma-separated), as an alternative to robot_tokens_file.
+pub const ROBOT_TOKENS_ENV: &str = "SEEQ_ROBOT_TOKENS";
+
+impl ServeConfig {
+    /// Layers CLI/env `args` over the optional config file.
+    pub fn load(args: ServeArgs, file: Option<&Path>) -> anyhow::Result<Self> {
+        let from_file = match file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading config {}: {e}", path.display()))?;
+                toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
+            }
+            None => ServeArgs::default(),
+        };
+        Ok(args.over(from_file).resolve())
+    }
+
+    pub fn engine(&self) -> EngineConfig {
+        EngineConfig {
+            max_batch_size: self.max_batch_size.max(1),
+            max_batch_tokens: self.max_batch_tokens,
+            max_batch_delay: std::time::Duration::from_millis(self.max_batch_delay_ms),
+            max_queue: self.max_queue.max(1),
+        }
+    }
+
+    /// The checkpoint to serve, None for the built-in demo.
+    pub fn checkpoint_spec(&self) -> Option<&str> {
+        Some(self.checkpoint.as_str()).filter(|s| !s.is_empty())
+    }
+
+    pub fn tls(&self) -> Option<(&Path, &Path)> {
+        let set = |p: &PathBuf| !p.as_os_str().is_empty();
+        (set(&self.tls_cert) && set(&self.tls_key)).then(|| (self.tls_cert.as_path(), self.tls_key.as_path()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_config_file_documents_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/seeq.toml");
+        let from_file = ServeConfig::load(ServeArgs::default(), Some(&path)).unwrap();
+        assert_eq!(from_file, ServeConfig::default());
+    }
+
+    #[test]
+    fn cli_beats_file_beats_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("seeq.toml");
+        std::fs::write(&file, "max_batch_size = 4\nmax_queue = 7\n").unwrap();
+        let cli = ServeArgs { max_batch_size: Some(2), ..Default::default() };
+        let cfg = ServeConfig::load(cli, Some(&file)).unwrap();
+        assert_eq!((cfg.max_batch_size, cfg.max_queue, cfg.max_candidates), (2, 7, 64));
+    }
+
+    #[test]
+    fn unknown_keys_in_the_file_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("seeq.toml");
+        std::fs::write(&file, "max_batch_szie = 4\n").unwrap();
+        let err = ServeConfig::load(ServeArgs::default(), Some(&file)).unwrap_err().to_string();
+        assert!(err.contains("max_batch_szie"), "{err}");
+    }
+}

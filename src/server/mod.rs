@@ -1,0 +1,195 @@
+//! The network face: tonic services (critic, health, reflection), auth, TLS, metrics, and the `serve`
+//! lifecycle: bind, load and warm up the model (NOT_SERVING meanwhile), SERVING, then on SIGTERM/SIGINT
+//! NOT_SERVING, stop accepting, drain in-flight requests, exit.
+
+pub mod auth;
+pub mod critic;
+pub mod metrics;
+pub mod status;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+use tonic_health::ServingStatus;
+
+use crate::checkpoint::LoadedCritic;
+use crate::config::{ServeConfig, ROBOT_TOKENS_ENV};
+use crate::engine::{Engine, ModelSlot, ServedModel};
+use crate::model::{Candidates, CriticInput};
+use crate::proto::v1::critic_service_server::CriticServiceServer;
+use auth::{Role, Tokens};
+use critic::CriticApi;
+
+/// Loads the model to serve; runs on a blocking thread after the port is bound.
+pub type Loader = Box<dyn FnOnce() -> anyhow::Result<ServedModel> + Send>;
+
+/// The loader for `config`: its checkpoint, or the built-in demo.
+pub fn checkpoint_loader(config: &ServeConfig) -> Loader {
+    let config = config.clone();
+    Box::new(move || {
+        let device = config.device.open()?;
+        let spec = match config.checkpoint_spec() {
+            Some(spec) => spec.to_string(),
+            None => crate::demo::builtin_demo_dir()?.display().to_string(),
+        };
+        let critic = LoadedCritic::load(&spec, &device, config.dtype)?;
+        let mut critic = critic;
+        critic.preprocessor = critic.preprocessor.with_max_candidates(config.max_candidates);
+        let version = model_version(&critic);
+        Ok(ServedModel { critic, version })
+    })
+}
+
+/// The version a checkpoint is served under: its directory name or hub id.
+pub fn model_version(critic: &LoadedCritic) -> String {
+    let source = &critic.files.source;
+    let name = std::path::Path::new(source).file_name().map(|n| n.to_string_lossy().into_owned());
+    match (critic.config.seeq.demo, name) {
+        (true, _) => format!("demo-{:x}", crate::demo::DEMO_SEED),
+        (false, Some(n)) if !source.contains('/') || std::path::Path::new(source).is_dir() => n,
+        _ => source.clone(),
+    }
+}
+
+/// One decode + score through the model, so the first robot does not pay for lazy allocations.
+fn warm_up(critic: &LoadedCritic) -> crate::Result<()> {
+    let cfg = &critic.config;
+    let size = cfg.vision_config.image_size;
+    let gray = candle_core::Tensor::zeros((3, size, size), candle_core::DType::F32, &candle_core::Device::Cpu)?;
+    let actions = candle_core::Tensor::zeros((1, cfg.seeq.action_horizon, cfg.seeq.action_dim), candle_core::DType::F32, &candle_core::Device::Cpu)?;
+    let input = CriticInput {
+        images: vec![Some(gray); cfg.seeq.camera_names.len()],
+        task_ids: critic.preprocessor.prompt().task_ids("warm up")?,
+        subtask_ids: None,
+        candidates: Some(Candidates { actions, valid_steps: cfg.seeq.action_horizon }),
+    };
+    critic.critic.run(&[input])?;
+    Ok(())
+}
+
+fn robot_tokens(config: &ServeConfig) -> anyhow::Result<Vec<String>> {
+    let mut tokens = Vec::new();
+    if !config.robot_tokens_file.as_os_str().is_empty() {
+        tokens.extend(auth::read_token_file(&config.robot_tokens_file)?);
+    }
+    if let Ok(list) = std::env::var(ROBOT_TOKENS_ENV) {
+        tokens.extend(list.split(',').map(str::trim).filter(|t| !t.is_empty()).map(String::from));
+    }
+    Ok(tokens)
+}
+
+/// Serves until `shutdown` resolves, then drains. `listener` is already bound; the model comes from
+/// `loader` (NOT_SERVING until it is loaded and warmed up). Returns an error if the model cannot be loaded.
+pub async fn serve(config: ServeConfig, listener: TcpListener, loader: Loader, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
+    health.set_service_status("", ServingStatus::NotServing).await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let tokens = Tokens::new(&robot_tokens(&config)?, &[]);
+    if tokens.enabled() {
+        tracing::info!(robot_tokens = tokens.robot_count(), "bearer-token auth is on");
+    }
+    let engine = Engine::start(config.engine());
+    let slot = Arc::new(ModelSlot::default());
+    let api = CriticApi { engine, slot: slot.clone(), max_request_bytes: config.max_request_bytes };
+    // tonic's own decode limit is a memory guard above ours, so that oversize requests get our
+    // INVALID_ARGUMENT naming the limit rather than a transport error.
+    let critic = CriticServiceServer::new(api).max_decoding_message_size(config.max_request_bytes.saturating_mul(2));
+    let critic_tokens = tokens.clone();
+    let critic = InterceptedService::new(critic, move |req: tonic::Request<()>| critic_tokens.check(&req, Role::Robot).map(|()| req));
+
+    let mut builder = Server::builder().layer(tower::util::MapRequestLayer::new(critic::stamp_deadline));
+    if let Some((cert, key)) = config.tls() {
+        let identity = Identity::from_pem(std::fs::read(cert).with_context(|| format!("reading {}", cert.display()))?, std::fs::read(key).with_context(|| format!("reading {}", key.display()))?);
+        builder = builder.tls_config(ServerTlsConfig::new().identity(identity))?;
+        tracing::info!("TLS is on");
+    }
+    let addr = listener.local_addr()?;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let draining = Arc::new(tokio::sync::Notify::new());
+    let drain_health = health.clone();
+    let drain_started = draining.clone();
+    let drain_signal = async move {
+        tokio::select! {
+            _ = shutdown => tracing::info!("shutdown requested: draining in-flight requests"),
+            _ = stop_rx => {}
+        }
+        drain_health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
+        drain_health.set_service_status("", ServingStatus::NotServing).await;
+        drain_started.notify_one();
+    };
+    let server = builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(critic)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain_signal);
+    tracing::info!(%addr, "gRPC listening (NOT_SERVING until the model is warmed up)");
+
+    let load = async move {
+        let model = tokio::task::spawn_blocking(move || -> anyhow::Result<ServedModel> {
+            let model = loader()?;
+            warm_up(&model.critic).context("warm-up forward pass")?;
+            Ok(model)
+        })
+        .await??;
+        let demo = model.critic.config.seeq.demo;
+        let version = model.version.clone();
+        if demo {
+            tracing::warn!(
+                "serving the built-in DEMO critic (random weights, not SeeQ-3B): its scores are meaningless. \
+                 Convert the SeeQ-3B checkpoint with tools/convert_orbax.py and pass --checkpoint DIR (or a hub id)."
+            );
+        }
+        metrics::set_model_info(&version, demo, None);
+        slot.swap(Arc::new(model));
+        health.set_serving::<CriticServiceServer<CriticApi>>().await;
+        health.set_service_status("", ServingStatus::Serving).await;
+        tracing::info!(%version, "model loaded and warmed up: SERVING");
+        anyhow::Ok(())
+    };
+    let drain_timeout = Duration::from_secs(config.drain_timeout_s);
+    tokio::pin!(server);
+    tokio::select! {
+        result = &mut server => return result.context("gRPC server"),
+        loaded = load => if let Err(e) = loaded {
+            let _ = stop_tx.send(());
+            let _ = tokio::time::timeout(drain_timeout, &mut server).await;
+            return Err(e.context("loading the model"));
+        },
+    }
+    let drain_deadline = async {
+        draining.notified().await;
+        tokio::time::sleep(drain_timeout).await;
+    };
+    tokio::select! {
+        result = server => result.context("gRPC server")?,
+        _ = drain_deadline => tracing::warn!(?drain_timeout, "drain timeout: exiting with requests still in flight"),
+    }
+    tracing::info!("drained; bye");
+    Ok(())
+}
+
+/// Resolves on SIGTERM or SIGINT.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
