@@ -31,7 +31,9 @@ fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> Critic
     let cfg = &loaded.config;
     let size = cfg.vision_config.image_size;
     let images = (0..cfg.seeq.camera_names.len())
-        .map(|c| Some(Tensor::rand(-1f32, 1f32, (3, size, size), &Device::Cpu).unwrap() * (0.5 + 0.1 * (robot + c) as f64)))
+        .map(|c| {
+            Some(Tensor::rand(-1f32, 1f32, (3, size, size), &Device::Cpu).unwrap() * (0.5 + 0.1 * (robot + c) as f64))
+        })
         .map(|t| t.map(|t| t.unwrap()))
         .collect();
     let prompt = loaded.preprocessor.prompt();
@@ -47,9 +49,14 @@ fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> Critic
 fn main() {
     let presets: Vec<Preset> = match std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect::<Vec<_>>() {
         names if names.is_empty() => vec![Preset::Demo, Preset::Medium],
-        names => names.iter().map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|medium|seeq3b")).collect(),
+        names => {
+            names.iter().map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|medium|seeq3b")).collect()
+        }
     };
-    println!("{:<8} {:>8} {:>9} {:>14} {:>14} {:>16}", "model", "params", "robots", "score (given)", "decode+score", "per robot given");
+    println!(
+        "{:<8} {:>8} {:>9} {:>14} {:>14} {:>16}",
+        "model", "params", "robots", "score (given)", "decode+score", "per robot given"
+    );
     for preset in presets {
         let dir = tempfile::tempdir().unwrap();
         let cfg = write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();

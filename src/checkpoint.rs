@@ -3,7 +3,6 @@
 
 use std::str::FromStr;
 
-
 use candle_core::{DType, Device};
 
 use crate::error::{Error, Result};

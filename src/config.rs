@@ -84,7 +84,8 @@ impl ServeConfig {
     pub fn load(args: ServeArgs, file: Option<&Path>) -> anyhow::Result<Self> {
         let from_file = match file {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading config {}: {e}", path.display()))?;
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("reading config {}: {e}", path.display()))?;
                 toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
             }
             None => ServeArgs::default(),
@@ -108,7 +109,7 @@ impl ServeConfig {
 
     pub fn tls(&self) -> Option<(&Path, &Path)> {
         let set = |p: &PathBuf| !p.as_os_str().is_empty();
-        (set(&self.tls_cert) && set(&self.tls_key)).then(|| (self.tls_cert.as_path(), self.tls_key.as_path()))
+        (set(&self.tls_cert) && set(&self.tls_key)).then_some((self.tls_cert.as_path(), self.tls_key.as_path()))
     }
 }
 

@@ -24,6 +24,11 @@ fn main() -> anyhow::Result<()> {
                 seeq::server::serve(config, listener, loader, seeq::server::shutdown_signal()).await
             })?;
         }
+        Command::Bench(args) => {
+            let runtime = tokio::runtime::Runtime::new()?;
+            let reports = runtime.block_on(seeq::cli::bench::run(args.clone()))?;
+            seeq::cli::bench::print(&args, &reports);
+        }
         Command::Score { model, request } => {
             let loaded = model.load()?;
             let out = seeq::cli::score::run(&loaded, &request)?;

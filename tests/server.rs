@@ -39,7 +39,12 @@ async fn concurrent_robots_share_batches_and_get_the_same_results_as_alone() {
         let reply = reply.expect("batched call succeeds").into_inner();
         assert_eq!(reply.subtask, alone[i].subtask);
         assert_eq!(reply.best_index, alone[i].best_index);
-        assert!(max_abs_diff(&reply.q_values, &alone[i].q_values) <= 1e-5, "{:?} vs {:?}", reply.q_values, alone[i].q_values);
+        assert!(
+            max_abs_diff(&reply.q_values, &alone[i].q_values) <= 1e-5,
+            "{:?} vs {:?}",
+            reply.q_values,
+            alone[i].q_values
+        );
     }
     let batches = server.metric("seeq_batch_size_requests_count", &[]) - batches_before;
     let requests = server.metric("seeq_batch_size_requests_sum", &[]) - requests_before;
@@ -62,7 +67,11 @@ async fn every_rpc_works_and_is_counted_in_the_metrics() {
 
     let (name, case) = fx.cases.iter().find(|(_, c)| c.subtask.is_none()).unwrap();
     let request = score_request(&fx, name, "r1");
-    let decoded = client.decode_subtask(pb::DecodeSubtaskRequest { observation: request.observation.clone() }).await.unwrap().into_inner();
+    let decoded = client
+        .decode_subtask(pb::DecodeSubtaskRequest { observation: request.observation.clone() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(Some(decoded.subtask.clone()), case.decoded_subtask_text);
     let scored = client.score_candidates(request).await.unwrap().into_inner();
     assert!(scored.subtask_decoded);
@@ -91,7 +100,9 @@ async fn every_rpc_works_and_is_counted_in_the_metrics() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_requests_get_invalid_argument_and_never_hurt_other_robots() {
     let fx = Fixture::load();
-    let server = TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "50", "--max-request-bytes", "200000"], &[]).await;
+    let server =
+        TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "50", "--max-request-bytes", "200000"], &[])
+            .await;
     let client = server.client().await;
     let good = score_request(&fx, "a_all_cams_given", "good");
     type Mutation = Box<dyn Fn(&mut pb::ScoreCandidatesRequest) + Send>;
@@ -104,17 +115,43 @@ async fn bad_requests_get_invalid_argument_and_never_hurt_other_robots() {
         ("must be finite", Box::new(|r| r.candidates.as_mut().unwrap().values[0] = f32::INFINITY)),
         ("valid_steps: must be in 1..=8", Box::new(|r| r.valid_steps = Some(0))),
         ("unknown camera \"top\"", Box::new(|r| r.observation.as_mut().unwrap().images[0].camera = "top".into())),
-        ("is given twice", Box::new(|r| { let img = r.observation.as_ref().unwrap().images[0].clone(); r.observation.as_mut().unwrap().images.push(img) })),
+        (
+            "is given twice",
+            Box::new(|r| {
+                let img = r.observation.as_ref().unwrap().images[0].clone();
+                r.observation.as_mut().unwrap().images.push(img)
+            }),
+        ),
         ("unknown embodiment \"spot\"", Box::new(|r| r.observation.as_mut().unwrap().embodiment = "spot".into())),
         ("task: must not be empty", Box::new(|r| r.observation.as_mut().unwrap().task = " ".into())),
         ("task: 129 tokens, the limit is 128", Box::new(|r| r.observation.as_mut().unwrap().task = "x".repeat(127))),
-        ("images[base_0_rgb]: raw image is 56x56x3", Box::new(|r| if let Some(pb::image::Data::Raw(raw)) = &mut r.observation.as_mut().unwrap().images[0].data { raw.rgb8.pop(); })),
-        ("images[base_0_rgb]: Gif images are not accepted; send JPEG, PNG or raw RGB8", Box::new(|r| r.observation.as_mut().unwrap().images[0].data = Some(pb::image::Data::Encoded(b"GIF89a...".to_vec())))),
-        ("unrecognised image header; send JPEG, PNG or raw RGB8", Box::new(|r| r.observation.as_mut().unwrap().images[1].data = Some(pb::image::Data::Encoded(vec![1, 2, 3])))),
+        (
+            "images[base_0_rgb]: raw image is 56x56x3",
+            Box::new(|r| {
+                if let Some(pb::image::Data::Raw(raw)) = &mut r.observation.as_mut().unwrap().images[0].data {
+                    raw.rgb8.pop();
+                }
+            }),
+        ),
+        (
+            "images[base_0_rgb]: Gif images are not accepted; send JPEG, PNG or raw RGB8",
+            Box::new(|r| {
+                r.observation.as_mut().unwrap().images[0].data = Some(pb::image::Data::Encoded(b"GIF89a...".to_vec()))
+            }),
+        ),
+        (
+            "unrecognised image header; send JPEG, PNG or raw RGB8",
+            Box::new(|r| {
+                r.observation.as_mut().unwrap().images[1].data = Some(pb::image::Data::Encoded(vec![1, 2, 3]))
+            }),
+        ),
         ("set either encoded or raw", Box::new(|r| r.observation.as_mut().unwrap().images[0].data = None)),
         ("observation: required", Box::new(|r| r.observation = None)),
         ("candidates: required", Box::new(|r| r.candidates = None)),
-        ("the limit is 200000 bytes", Box::new(|r| r.candidates.as_mut().unwrap().values.extend(std::iter::repeat_n(0.0, 60_000)))),
+        (
+            "the limit is 200000 bytes",
+            Box::new(|r| r.candidates.as_mut().unwrap().values.extend(std::iter::repeat_n(0.0, 60_000))),
+        ),
     ];
     // Each bad request runs concurrently with good ones that must all succeed, unharmed.
     for (expect, mutate) in bad {
@@ -156,7 +193,12 @@ async fn an_expired_request_is_dropped_before_compute() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_full_queue_answers_resource_exhausted_at_once() {
     let fx = Fixture::load();
-    let server = TestServer::start(&fixture_checkpoint(), &["--max-queue", "2", "--max-batch-size", "1", "--max-batch-delay-ms", "0"], &[]).await;
+    let server = TestServer::start(
+        &fixture_checkpoint(),
+        &["--max-queue", "2", "--max-batch-size", "1", "--max-batch-delay-ms", "0"],
+        &[],
+    )
+    .await;
     let client = server.client().await;
     let handles: Vec<_> = (0..48)
         .map(|i| {
@@ -190,9 +232,13 @@ async fn reflection_lists_the_critic_and_health_services() {
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     let server = TestServer::start(&fixture_checkpoint(), &[], &[]).await;
     let mut client = ServerReflectionClient::new(server.channel().await);
-    let request = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
     let mut replies = client.server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) = replies.next().await.unwrap().unwrap().message_response else {
+    let Some(MessageResponse::ListServicesResponse(list)) = replies.next().await.unwrap().unwrap().message_response
+    else {
         panic!("expected a service list");
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
@@ -203,7 +249,8 @@ async fn reflection_lists_the_critic_and_health_services() {
 #[tokio::test]
 async fn bearer_tokens_guard_the_critic_but_not_health() {
     let fx = Fixture::load();
-    let server = TestServer::start(&fixture_checkpoint(), &[], &[("SEEQ_ROBOT_TOKENS", "robot-1-secret,robot-2-secret")]).await;
+    let server =
+        TestServer::start(&fixture_checkpoint(), &[], &[("SEEQ_ROBOT_TOKENS", "robot-1-secret,robot-2-secret")]).await;
     let mut client = server.client().await;
     let call = |token: Option<&str>| {
         let mut r = tonic::Request::new(score_request(&fx, "a_all_cams_given", "r"));
@@ -229,7 +276,12 @@ async fn tls_serves_a_client_that_trusts_the_certificate() {
     let (grpc_port, metrics_port) = (common::server::free_port(), common::server::free_port());
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_seeq"))
         .args(["serve", "--checkpoint", fixture_checkpoint().to_str().unwrap()])
-        .args(["--grpc-addr", &format!("127.0.0.1:{grpc_port}"), "--metrics-addr", &format!("127.0.0.1:{metrics_port}")])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{grpc_port}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{metrics_port}"),
+        ])
         .args(["--tls-cert", cert_path.to_str().unwrap(), "--tls-key", key_path.to_str().unwrap()])
         .env("RUST_LOG", "warn")
         .spawn()
@@ -239,7 +291,10 @@ async fn tls_serves_a_client_that_trusts_the_certificate() {
         .domain_name("localhost");
     let mut reply = None;
     for _ in 0..200 {
-        let endpoint = tonic::transport::Channel::from_shared(format!("https://127.0.0.1:{grpc_port}")).unwrap().tls_config(tls.clone()).unwrap();
+        let endpoint = tonic::transport::Channel::from_shared(format!("https://127.0.0.1:{grpc_port}"))
+            .unwrap()
+            .tls_config(tls.clone())
+            .unwrap();
         if let Ok(channel) = endpoint.connect().await {
             let mut client = pb::critic_service_client::CriticServiceClient::new(channel);
             match client.score_candidates(score_request(&fx, "a_all_cams_given", "tls")).await {
@@ -262,7 +317,9 @@ async fn tls_serves_a_client_that_trusts_the_certificate() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sigterm_drains_in_flight_requests_then_exits_zero() {
     let fx = Fixture::load();
-    let mut server = TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "300", "--drain-timeout-s", "20"], &[]).await;
+    let mut server =
+        TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "300", "--drain-timeout-s", "20"], &[])
+            .await;
     let client = server.client().await;
     // In flight: waiting in the 300 ms batching window when SIGTERM arrives.
     let handles: Vec<_> = (0..6)
@@ -284,4 +341,20 @@ async fn sigterm_drains_in_flight_requests_then_exits_zero() {
     .unwrap()
     .0;
     assert!(status.success(), "exit status {status:?}");
+}
+
+#[tokio::test]
+async fn a_request_whose_client_went_away_is_dropped_before_compute() {
+    let fx = Fixture::load();
+    let server = TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "500"], &[]).await;
+    let mut client = server.client().await;
+    let scored_before = server.metric("seeq_candidates_scored_total", &[]);
+    let request = score_request(&fx, "a_all_cams_given", "gone");
+    let call = tokio::spawn(async move { client.score_candidates(request).await });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    call.abort();
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    assert_eq!(server.metric("seeq_candidates_scored_total", &[]), scored_before, "an abandoned request was computed");
+    assert_eq!(server.metric("seeq_jobs_dropped_total", &["reason=\"cancelled\""]), 1.0);
+    assert_eq!(server.metric("seeq_requests_total", &["outcome=\"cancelled\""]), 1.0);
 }

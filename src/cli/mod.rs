@@ -1,5 +1,6 @@
 //! The `seeq` command line.
 
+pub mod bench;
 pub mod score;
 
 use std::path::PathBuf;
@@ -37,6 +38,9 @@ pub enum Command {
         #[command(flatten)]
         args: crate::config::ServeArgs,
     },
+    /// Fleet load generator: K robots replanning at R Hz against a server (or, with no --target, an
+    /// in-process server with and without batching, side by side).
+    Bench(bench::BenchArgs),
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {
         #[command(flatten)]

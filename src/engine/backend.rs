@@ -46,7 +46,8 @@ fn run_group(jobs: Vec<Job>) {
     let model = jobs[0].model.clone();
     let inputs: Vec<CriticInput> = jobs.iter().map(|j| j.input.clone()).collect();
     metrics::histogram!("seeq_batch_size_requests").record(jobs.len() as f64);
-    let candidates: usize = inputs.iter().filter_map(|i| i.candidates.as_ref()).map(|c| c.actions.dim(0).unwrap_or(0)).sum();
+    let candidates: usize =
+        inputs.iter().filter_map(|i| i.candidates.as_ref()).map(|c| c.actions.dim(0).unwrap_or(0)).sum();
     metrics::histogram!("seeq_batch_size_candidates").record(candidates as f64);
 
     let started = Instant::now();

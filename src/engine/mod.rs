@@ -105,7 +105,12 @@ impl Engine {
     /// Queues `input` for `model` and waits for its result. Refuses at once when the queue is full. A job
     /// whose `deadline` passes before its batch starts is answered DeadlineExceeded without being computed;
     /// if the caller stops waiting (the client went away), the job is dropped before compute.
-    pub async fn submit(&self, model: Arc<ServedModel>, input: CriticInput, deadline: Option<Instant>) -> Result<CriticOutput, EngineError> {
+    pub async fn submit(
+        &self,
+        model: Arc<ServedModel>,
+        input: CriticInput,
+        deadline: Option<Instant>,
+    ) -> Result<CriticOutput, EngineError> {
         let kind = if input.candidates.is_some() { JobKind::Score } else { JobKind::Decode };
         let tokens = queue::job_tokens(&model.critic.config, &input);
         let (reply, answer) = oneshot::channel();

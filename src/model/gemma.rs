@@ -210,7 +210,10 @@ impl Gemma {
         new_valid: &[Vec<bool>],
     ) -> Result<(Tensor, KvCache)> {
         let rope = ops::rope_tables(positions, self.cfg.head_dim, self.cfg.rope_theta(), embeds.dtype())?;
-        let mask = mask.to_dtype(DType::F32)?;
+        // Expanded over heads once per pass: a contiguous add in each layer is several times faster than a
+        // broadcast one.
+        let (b, _, t, l) = mask.dims4()?;
+        let mask = mask.to_dtype(DType::F32)?.broadcast_as((b, self.cfg.num_attention_heads, t, l))?.contiguous()?;
         let mut x = embeds.clone();
         let mut layers = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {

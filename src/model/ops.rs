@@ -7,7 +7,8 @@ use candle_core::{DType, Result, Tensor, D};
 /// `q` is [b, heads, t, d]; `k` and `v` are [b, kv_heads, l, d] with `heads` a multiple of `kv_heads`
 /// (query head h reads kv head h / (heads / kv_heads), as transformers' `repeat_kv` does). Grouping the
 /// query heads of one kv head into the row dimension avoids materialising repeated keys, which matters for
-/// Gemma-2B's single kv head. `mask` is additive and broadcast to [b, heads, t, l]. The softmax runs in f32.
+/// Gemma-2B's single kv head. `mask` is additive, [b, heads, t, l] or broadcastable to it (a full-size
+/// contiguous mask is the fast path). The softmax runs in f32.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let (b, heads, t, d) = q.dims4()?;
     let (_, kv_heads, l, _) = k.dims4()?;
@@ -16,6 +17,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
     let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?.reshape((b, heads, t, l))?;
     let scores = scores.to_dtype(DType::F32)?;
     let scores = match mask {
+        Some(m) if m.dims() == scores.dims() => (scores + m)?,
         Some(m) => scores.broadcast_add(m)?,
         None => scores,
     };

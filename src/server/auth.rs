@@ -27,7 +27,8 @@ fn digest(token: &str) -> [u8; 32] {
 
 /// Tokens of a file: one per line, blank lines and '#' comments ignored.
 pub fn read_token_file(path: &Path) -> anyhow::Result<Vec<String>> {
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading token file {}: {e}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading token file {}: {e}", path.display()))?;
     Ok(text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(String::from).collect())
 }
 
@@ -65,11 +66,10 @@ impl Tokens {
         let header = request.metadata().get("authorization").ok_or_else(|| {
             Status::unauthenticated("missing credentials: send metadata `authorization: Bearer <token>`")
         })?;
-        let token = header
-            .to_str()
-            .ok()
-            .and_then(|h| h.strip_prefix("Bearer "))
-            .ok_or_else(|| Status::unauthenticated("malformed authorization metadata: expected `Bearer <token>`"))?;
+        let token =
+            header.to_str().ok().and_then(|h| h.strip_prefix("Bearer ")).ok_or_else(|| {
+                Status::unauthenticated("malformed authorization metadata: expected `Bearer <token>`")
+            })?;
         match self.role_of(token.trim()) {
             Some(role) if role >= needed => Ok(()),
             Some(_) => Err(Status::permission_denied("this token may not call this service")),
@@ -94,11 +94,20 @@ mod tests {
     fn roles_and_missing_credentials() {
         let tokens = Tokens::new(&["robot-secret".into()], &["admin-secret".into()]);
         assert_eq!(tokens.check(&call(None), Role::Robot).unwrap_err().code(), tonic::Code::Unauthenticated);
-        assert_eq!(tokens.check(&call(Some("robot-secret")), Role::Robot).unwrap_err().code(), tonic::Code::Unauthenticated);
+        assert_eq!(
+            tokens.check(&call(Some("robot-secret")), Role::Robot).unwrap_err().code(),
+            tonic::Code::Unauthenticated
+        );
         assert!(tokens.check(&call(Some("Bearer robot-secret")), Role::Robot).is_ok());
         assert!(tokens.check(&call(Some("Bearer admin-secret")), Role::Robot).is_ok());
-        assert_eq!(tokens.check(&call(Some("Bearer robot-secret")), Role::Admin).unwrap_err().code(), tonic::Code::PermissionDenied);
-        assert_eq!(tokens.check(&call(Some("Bearer guess")), Role::Robot).unwrap_err().code(), tonic::Code::PermissionDenied);
+        assert_eq!(
+            tokens.check(&call(Some("Bearer robot-secret")), Role::Admin).unwrap_err().code(),
+            tonic::Code::PermissionDenied
+        );
+        assert_eq!(
+            tokens.check(&call(Some("Bearer guess")), Role::Robot).unwrap_err().code(),
+            tonic::Code::PermissionDenied
+        );
         assert!(Tokens::default().check(&call(None), Role::Admin).is_ok());
     }
 }

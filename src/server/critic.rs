@@ -32,7 +32,8 @@ pub struct Deadline(pub Instant);
 /// CANCELLED.
 pub fn stamp_deadline<B>(mut request: http::Request<B>) -> http::Request<B> {
     let timeout = request.headers().get("grpc-timeout").and_then(|v| v.to_str().ok()).and_then(parse_grpc_timeout);
-    if let Some(deadline) = timeout.and_then(|t| Instant::now().checked_add(t - (t / 10).min(Duration::from_millis(5)))) {
+    if let Some(deadline) = timeout.and_then(|t| Instant::now().checked_add(t - (t / 10).min(Duration::from_millis(5))))
+    {
         request.extensions_mut().insert(Deadline(deadline));
     }
     request
@@ -80,7 +81,10 @@ impl CriticApi {
     fn check_size(&self, message: &impl Message) -> Result<(), Failure> {
         let len = message.encoded_len();
         if len > self.max_request_bytes {
-            return Err(Failure::invalid(format!("request is {len} bytes, the limit is {} bytes", self.max_request_bytes)));
+            return Err(Failure::invalid(format!(
+                "request is {len} bytes, the limit is {} bytes",
+                self.max_request_bytes
+            )));
         }
         Ok(())
     }
@@ -99,7 +103,9 @@ impl CriticApi {
             .map_err(|e| Failure::new(tonic::Code::Internal, "internal", format!("preprocessing panicked: {e}")))??;
         let submitted = self.engine.submit(model, input, deadline);
         let out = match deadline {
-            Some(d) => tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded)??,
+            Some(d) => {
+                tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded)??
+            }
             None => submitted.await?,
         };
         Ok((out, request))
@@ -122,7 +128,10 @@ impl CriticApi {
         })
     }
 
-    async fn score(&self, request: Request<pb::ScoreCandidatesRequest>) -> Result<pb::ScoreCandidatesResponse, Failure> {
+    async fn score(
+        &self,
+        request: Request<pb::ScoreCandidatesRequest>,
+    ) -> Result<pb::ScoreCandidatesResponse, Failure> {
         let deadline = deadline_of(&request);
         let request = request.into_inner();
         self.check_size(&request)?;
@@ -175,15 +184,24 @@ impl CriticApi {
 
 #[tonic::async_trait]
 impl CriticService for CriticApi {
-    async fn decode_subtask(&self, request: Request<pb::DecodeSubtaskRequest>) -> Result<Response<pb::DecodeSubtaskResponse>, Status> {
+    async fn decode_subtask(
+        &self,
+        request: Request<pb::DecodeSubtaskRequest>,
+    ) -> Result<Response<pb::DecodeSubtaskResponse>, Status> {
         RpcTimer::start("DecodeSubtask").finish(self.decode(request).await)
     }
 
-    async fn score_candidates(&self, request: Request<pb::ScoreCandidatesRequest>) -> Result<Response<pb::ScoreCandidatesResponse>, Status> {
+    async fn score_candidates(
+        &self,
+        request: Request<pb::ScoreCandidatesRequest>,
+    ) -> Result<Response<pb::ScoreCandidatesResponse>, Status> {
         RpcTimer::start("ScoreCandidates").finish(self.score(request).await)
     }
 
-    async fn get_model_info(&self, _request: Request<pb::GetModelInfoRequest>) -> Result<Response<pb::GetModelInfoResponse>, Status> {
+    async fn get_model_info(
+        &self,
+        _request: Request<pb::GetModelInfoRequest>,
+    ) -> Result<Response<pb::GetModelInfoResponse>, Status> {
         RpcTimer::start("GetModelInfo").finish(self.info())
     }
 }

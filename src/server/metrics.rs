@@ -53,8 +53,10 @@ impl RpcTimer {
 
     fn record(&mut self, outcome: &'static str, reason: &'static str) {
         self.done = true;
-        metrics::counter!("seeq_requests_total", "rpc" => self.rpc, "outcome" => outcome, "reason" => reason).increment(1);
-        metrics::histogram!("seeq_request_duration_seconds", "rpc" => self.rpc).record(self.started.elapsed().as_secs_f64());
+        metrics::counter!("seeq_requests_total", "rpc" => self.rpc, "outcome" => outcome, "reason" => reason)
+            .increment(1);
+        metrics::histogram!("seeq_request_duration_seconds", "rpc" => self.rpc)
+            .record(self.started.elapsed().as_secs_f64());
     }
 
     pub fn finish<T>(mut self, result: Result<T, Failure>) -> Result<Response<T>, Status> {

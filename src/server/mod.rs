@@ -62,7 +62,11 @@ fn warm_up(critic: &LoadedCritic) -> crate::Result<()> {
     let cfg = &critic.config;
     let size = cfg.vision_config.image_size;
     let gray = candle_core::Tensor::zeros((3, size, size), candle_core::DType::F32, &candle_core::Device::Cpu)?;
-    let actions = candle_core::Tensor::zeros((1, cfg.seeq.action_horizon, cfg.seeq.action_dim), candle_core::DType::F32, &candle_core::Device::Cpu)?;
+    let actions = candle_core::Tensor::zeros(
+        (1, cfg.seeq.action_horizon, cfg.seeq.action_dim),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )?;
     let input = CriticInput {
         images: vec![Some(gray); cfg.seeq.camera_names.len()],
         task_ids: critic.preprocessor.prompt().task_ids("warm up")?,
@@ -86,7 +90,12 @@ fn robot_tokens(config: &ServeConfig) -> anyhow::Result<Vec<String>> {
 
 /// Serves until `shutdown` resolves, then drains. `listener` is already bound; the model comes from
 /// `loader` (NOT_SERVING until it is loaded and warmed up). Returns an error if the model cannot be loaded.
-pub async fn serve(config: ServeConfig, listener: TcpListener, loader: Loader, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+pub async fn serve(
+    config: ServeConfig,
+    listener: TcpListener,
+    loader: Loader,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -106,11 +115,16 @@ pub async fn serve(config: ServeConfig, listener: TcpListener, loader: Loader, s
     // INVALID_ARGUMENT naming the limit rather than a transport error.
     let critic = CriticServiceServer::new(api).max_decoding_message_size(config.max_request_bytes.saturating_mul(2));
     let critic_tokens = tokens.clone();
-    let critic = InterceptedService::new(critic, move |req: tonic::Request<()>| critic_tokens.check(&req, Role::Robot).map(|()| req));
+    let critic = InterceptedService::new(critic, move |req: tonic::Request<()>| {
+        critic_tokens.check(&req, Role::Robot).map(|()| req)
+    });
 
     let mut builder = Server::builder().layer(tower::util::MapRequestLayer::new(critic::stamp_deadline));
     if let Some((cert, key)) = config.tls() {
-        let identity = Identity::from_pem(std::fs::read(cert).with_context(|| format!("reading {}", cert.display()))?, std::fs::read(key).with_context(|| format!("reading {}", key.display()))?);
+        let identity = Identity::from_pem(
+            std::fs::read(cert).with_context(|| format!("reading {}", cert.display()))?,
+            std::fs::read(key).with_context(|| format!("reading {}", key.display()))?,
+        );
         builder = builder.tls_config(ServerTlsConfig::new().identity(identity))?;
         tracing::info!("TLS is on");
     }
@@ -184,7 +198,8 @@ pub async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        let mut term =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
         tokio::select! {
             _ = ctrl_c => {}
             _ = term.recv() => {}

@@ -129,9 +129,19 @@ pub fn score_request(fx: &Fixture, name: &str, robot: &str) -> seeq::proto::v1::
         .collect();
     let (dims, values) = fx.candidate_values(name);
     pb::ScoreCandidatesRequest {
-        observation: Some(pb::Observation { robot_id: robot.into(), task: case.task.clone(), embodiment: case.embodiment.clone(), images }),
+        observation: Some(pb::Observation {
+            robot_id: robot.into(),
+            task: case.task.clone(),
+            embodiment: case.embodiment.clone(),
+            images,
+        }),
         subtask: case.subtask.clone(),
-        candidates: Some(pb::ActionCandidates { count: dims[0] as u32, steps: dims[1] as u32, dims: dims[2] as u32, values }),
+        candidates: Some(pb::ActionCandidates {
+            count: dims[0] as u32,
+            steps: dims[1] as u32,
+            dims: dims[2] as u32,
+            values,
+        }),
         valid_steps: Some(case.valid_steps as u32),
         normalized: case.normalized,
     }

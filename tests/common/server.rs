@@ -29,7 +29,12 @@ impl TestServer {
             let (grpc_port, metrics_port) = (free_port(), free_port());
             let mut cmd = Command::new(env!("CARGO_BIN_EXE_seeq"));
             cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
-                .args(["--grpc-addr", &format!("127.0.0.1:{grpc_port}"), "--metrics-addr", &format!("127.0.0.1:{metrics_port}")])
+                .args([
+                    "--grpc-addr",
+                    &format!("127.0.0.1:{grpc_port}"),
+                    "--metrics-addr",
+                    &format!("127.0.0.1:{metrics_port}"),
+                ])
                 .args(extra)
                 .env("RUST_LOG", "warn")
                 .env_remove("SEEQ_ROBOT_TOKENS")
@@ -60,7 +65,10 @@ impl TestServer {
 
     pub async fn health(&self) -> Option<ServingStatus> {
         let channel = Channel::from_shared(self.url()).unwrap().connect().await.ok()?;
-        let reply = HealthClient::new(channel).check(HealthCheckRequest { service: "seeq.v1.CriticService".into() }).await.ok()?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest { service: "seeq.v1.CriticService".into() })
+            .await
+            .ok()?;
         ServingStatus::try_from(reply.into_inner().status).ok()
     }
 

@@ -1,0 +1,277 @@
+"""`CriticClient`: the SeeQ critic over gRPC, with numpy in and numpy out."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import random
+import time
+from collections.abc import Mapping
+from typing import Any, Callable, Union
+
+import grpc
+import numpy as np
+
+from . import errors
+from ._proto import critic_pb2 as pb
+from ._proto import critic_pb2_grpc as pb_grpc
+
+# One camera's image: an HxWx3 uint8 array, or the bytes of a JPEG/PNG file sent as they are.
+ImageLike = Union[np.ndarray, bytes]
+
+IMAGE_FORMATS = ("raw", "jpeg", "png")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelInfo:
+    """What the server hosts (GetModelInfo), to shape requests with."""
+
+    model_version: str
+    camera_names: tuple[str, ...]
+    action_dim: int
+    action_horizon: int
+    max_candidates: int
+    embodiments: tuple[str, ...]
+    demo: bool
+    image_size: int
+    max_subtask_tokens: int
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeResult:
+    subtask: str
+    model_version: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoreResult:
+    """One Q-value per candidate (float32, request order), the index of the best, and the subtask used."""
+
+    q_values: np.ndarray
+    best_index: int
+    subtask: str
+    subtask_decoded: bool
+    model_version: str
+
+
+@dataclasses.dataclass(frozen=True)
+class RetryPolicy:
+    """Retries on UNAVAILABLE only: `retries` more tries, sleeping initial*multiplier^i (capped at maximum),
+    scaled by a random factor in [1-jitter, 1], and never past the call's deadline."""
+
+    retries: int = 3
+    initial_backoff: float = 0.1
+    max_backoff: float = 2.0
+    multiplier: float = 2.0
+    jitter: float = 0.2
+
+    def delay(self, attempt: int) -> float:
+        base = min(self.max_backoff, self.initial_backoff * self.multiplier**attempt)
+        return base * (1.0 - self.jitter * random.random())
+
+
+def encode_image(camera: str, image: ImageLike, image_format: str = "raw", jpeg_quality: int = 90) -> pb.Image:
+    """One camera's proto Image. Arrays must be HxWx3 uint8 (RGB); bytes are a JPEG or PNG file, sent as is."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        return pb.Image(camera=camera, encoded=bytes(image))
+    array = np.asarray(image)
+    if array.ndim != 3 or array.shape[2] != 3:
+        raise ValueError(f"images[{camera}]: expected an HxWx3 array, got shape {array.shape}")
+    if array.dtype != np.uint8:
+        raise ValueError(f"images[{camera}]: expected dtype uint8, got {array.dtype}")
+    if image_format == "raw":
+        height, width, _ = array.shape
+        raw = pb.RawImage(height=height, width=width, rgb8=np.ascontiguousarray(array).tobytes())
+        return pb.Image(camera=camera, raw=raw)
+    if image_format in ("jpeg", "png"):
+        from PIL import Image as PILImage
+
+        buf = io.BytesIO()
+        pil = PILImage.fromarray(np.ascontiguousarray(array))
+        if image_format == "jpeg":
+            pil.save(buf, format="JPEG", quality=jpeg_quality)
+        else:
+            pil.save(buf, format="PNG")
+        return pb.Image(camera=camera, encoded=buf.getvalue())
+    raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+
+
+def make_observation(
+    images: Mapping[str, ImageLike],
+    task: str,
+    *,
+    embodiment: str = "",
+    robot_id: str = "",
+    image_format: str = "raw",
+    jpeg_quality: int = 90,
+) -> pb.Observation:
+    return pb.Observation(
+        robot_id=robot_id,
+        task=task,
+        embodiment=embodiment,
+        images=[encode_image(c, img, image_format, jpeg_quality) for c, img in images.items()],
+    )
+
+
+def make_candidates(candidates: Any) -> pb.ActionCandidates:
+    """N x H x D candidate chunks (anything numpy converts) as ActionCandidates (float32, row-major)."""
+    array = np.asarray(candidates, dtype=np.float32)
+    if array.ndim != 3:
+        raise ValueError(f"candidates: expected an N x H x D array, got shape {array.shape}")
+    count, steps, dims = array.shape
+    return pb.ActionCandidates(count=count, steps=steps, dims=dims, values=array.ravel().tolist())
+
+
+class CriticClient:
+    """A client of one critic server. Thread-safe; share one per process.
+
+    target: "host:port" ("https://host:port" turns TLS on).
+    tls / root_certificates / tls_server_name: TLS, with the system's roots or these PEM roots, and the name
+        to check in the server's certificate when it differs from the host.
+    token: bearer token for servers with robot auth on (sent as `authorization: Bearer <token>`).
+    timeout: the default deadline of each call in seconds, retries included (None: no deadline).
+    retries: a RetryPolicy or a count of retries on UNAVAILABLE (0: none).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        tls: bool = False,
+        root_certificates: bytes | None = None,
+        tls_server_name: str | None = None,
+        token: str | None = None,
+        timeout: float | None = 10.0,
+        retries: RetryPolicy | int = RetryPolicy(),
+        options: list[tuple[str, Any]] | None = None,
+    ):
+        if target.startswith("https://"):
+            target, tls = target[len("https://") :], True
+        elif target.startswith("http://"):
+            target = target[len("http://") :]
+        self.target = target
+        self.timeout = timeout
+        self.retry = retries if isinstance(retries, RetryPolicy) else RetryPolicy(retries=int(retries))
+        self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        reconnect_ms = max(50, int(self.retry.initial_backoff * 1000))
+        opts: list[tuple[str, Any]] = [
+            ("grpc.max_send_message_length", -1),
+            ("grpc.max_receive_message_length", 64 * 1024 * 1024),
+            # Reconnect about as fast as we retry, so a retry after a restart finds a fresh connection.
+            ("grpc.initial_reconnect_backoff_ms", reconnect_ms),
+            ("grpc.min_reconnect_backoff_ms", reconnect_ms),
+            ("grpc.max_reconnect_backoff_ms", max(reconnect_ms, int(self.retry.max_backoff * 1000))),
+        ]
+        if tls_server_name:
+            opts.append(("grpc.ssl_target_name_override", tls_server_name))
+        opts.extend(options or [])
+        if tls or root_certificates is not None:
+            credentials = grpc.ssl_channel_credentials(root_certificates=root_certificates)
+            self._channel = grpc.secure_channel(target, credentials, options=opts)
+        else:
+            self._channel = grpc.insecure_channel(target, options=opts)
+        self._stub = pb_grpc.CriticServiceStub(self._channel)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "CriticClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- RPCs ---------------------------------------------------------------------------------------------
+
+    def model_info(self, *, timeout: float | None = ...) -> ModelInfo:  # type: ignore[assignment]
+        r = self.call("GetModelInfo", pb.GetModelInfoRequest(), timeout=timeout)
+        return ModelInfo(
+            model_version=r.model_version,
+            camera_names=tuple(r.camera_names),
+            action_dim=r.action_dim,
+            action_horizon=r.action_horizon,
+            max_candidates=r.max_candidates,
+            embodiments=tuple(r.embodiments),
+            demo=r.demo,
+            image_size=r.image_size,
+            max_subtask_tokens=r.max_subtask_tokens,
+        )
+
+    def decode_subtask(
+        self,
+        images: Mapping[str, ImageLike],
+        task: str,
+        *,
+        embodiment: str = "",
+        robot_id: str = "",
+        image_format: str = "raw",
+        jpeg_quality: int = 90,
+        timeout: float | None = ...,  # type: ignore[assignment]
+    ) -> DecodeResult:
+        """Decodes the active subtask from the images and task."""
+        obs = make_observation(
+            images, task, embodiment=embodiment, robot_id=robot_id, image_format=image_format, jpeg_quality=jpeg_quality
+        )
+        r = self.call("DecodeSubtask", pb.DecodeSubtaskRequest(observation=obs), timeout=timeout)
+        return DecodeResult(subtask=r.subtask, model_version=r.model_version)
+
+    def score(
+        self,
+        images: Mapping[str, ImageLike],
+        candidates: Any,
+        task: str,
+        *,
+        subtask: str | None = None,
+        embodiment: str = "",
+        robot_id: str = "",
+        valid_steps: int | None = None,
+        normalized: bool = False,
+        image_format: str = "raw",
+        jpeg_quality: int = 90,
+        timeout: float | None = ...,  # type: ignore[assignment]
+    ) -> ScoreResult:
+        """Scores N x H x D candidate chunks. Without `subtask` the critic decodes it first (same prefix pass)
+        and returns it in the result, to be passed back on the next calls."""
+        obs = make_observation(
+            images, task, embodiment=embodiment, robot_id=robot_id, image_format=image_format, jpeg_quality=jpeg_quality
+        )
+        request = pb.ScoreCandidatesRequest(observation=obs, candidates=make_candidates(candidates), normalized=normalized)
+        if subtask is not None:
+            request.subtask = subtask
+        if valid_steps is not None:
+            request.valid_steps = int(valid_steps)
+        r = self.call("ScoreCandidates", request, timeout=timeout)
+        return ScoreResult(
+            q_values=np.asarray(r.q_values, dtype=np.float32),
+            best_index=int(r.best_index),
+            subtask=r.subtask,
+            subtask_decoded=r.subtask_decoded,
+            model_version=r.model_version,
+        )
+
+    # -- the raw layer --------------------------------------------------------------------------------------
+
+    def call(self, rpc: str, request: Any, *, timeout: float | None = ...) -> Any:  # type: ignore[assignment]
+        """Calls `rpc` ("ScoreCandidates", ...) with a proto request; returns the proto response.
+
+        The deadline (`timeout`, default the client's) covers every try. UNAVAILABLE is retried with backoff;
+        every other failure raises its typed CriticError at once."""
+        method: Callable[..., Any] = getattr(self._stub, rpc)
+        timeout = self.timeout if timeout is ... else timeout
+        deadline = None if timeout is None else time.monotonic() + timeout
+        attempt = 0
+        while True:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                raise errors.DeadlineExceededError(f"{rpc}: the {timeout} s deadline passed before the critic answered")
+            try:
+                return method(request, timeout=remaining, metadata=self._metadata)
+            except grpc.RpcError as err:
+                typed = errors.from_rpc_error(err)
+                if not isinstance(typed, errors.UnavailableError) or attempt >= self.retry.retries:
+                    raise typed from None
+                pause = self.retry.delay(attempt)
+                if deadline is not None and time.monotonic() + pause >= deadline:
+                    raise typed from None
+                time.sleep(pause)
+                attempt += 1

@@ -1,0 +1,317 @@
+//! `CriticClient`: the generated tonic client behind deadlines, retries on UNAVAILABLE, TLS and tokens.
+
+use std::future::Future;
+use std::time::Duration;
+
+use tokio::time::Instant;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::{Response, Status};
+
+use crate::proto::v1 as pb;
+use crate::proto::v1::critic_service_client::CriticServiceClient;
+use crate::types::{Candidates, DecodeResult, ModelInfo, Observation, ScoreOptions, ScoreResult};
+use crate::ClientError;
+
+/// Retries on UNAVAILABLE only: `retries` more tries, sleeping `initial_backoff * multiplier^i` (capped at
+/// `max_backoff`), scaled by a random factor in [1 - jitter, 1], and never past the call's deadline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RetryPolicy {
+    pub retries: u32,
+    pub initial_backoff: Duration,
+    pub max_backoff: Duration,
+    pub multiplier: f64,
+    pub jitter: f64,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        Self {
+            retries: 3,
+            initial_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(2),
+            multiplier: 2.0,
+            jitter: 0.2,
+        }
+    }
+}
+
+impl RetryPolicy {
+    /// No retries at all.
+    pub fn none() -> Self {
+        Self { retries: 0, ..Self::default() }
+    }
+
+    /// The pause before retry number `attempt` (0-based).
+    pub fn delay(&self, attempt: u32) -> Duration {
+        let base = self.initial_backoff.as_secs_f64() * self.multiplier.powi(attempt as i32);
+        let base = base.min(self.max_backoff.as_secs_f64());
+        Duration::from_secs_f64(base * (1.0 - self.jitter.clamp(0.0, 1.0) * rand::random::<f64>()))
+    }
+}
+
+/// TLS to the critic: trust `ca_pem` (PEM roots) or, without it, the public web roots; check the server's
+/// certificate for `domain` (default: the URL's host).
+#[derive(Debug, Clone, Default)]
+pub struct TlsOptions {
+    pub ca_pem: Option<Vec<u8>>,
+    pub domain: Option<String>,
+}
+
+/// How to reach the critic.
+#[derive(Debug, Clone)]
+pub struct ClientOptions {
+    /// TLS; also turned on by an `https://` URL.
+    pub tls: Option<TlsOptions>,
+    /// Bearer token for servers with robot auth on (sent as `authorization: Bearer <token>`).
+    pub token: Option<String>,
+    /// Default deadline of each call, retries included. None: no deadline.
+    pub timeout: Option<Duration>,
+    /// Limit on establishing the connection.
+    pub connect_timeout: Duration,
+    pub retry: RetryPolicy,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        Self {
+            tls: None,
+            token: None,
+            timeout: Some(Duration::from_secs(10)),
+            connect_timeout: Duration::from_secs(5),
+            retry: RetryPolicy::default(),
+        }
+    }
+}
+
+impl ClientOptions {
+    pub fn token(mut self, token: impl Into<String>) -> Self {
+        self.token = Some(token.into());
+        self
+    }
+
+    pub fn timeout(mut self, timeout: Option<Duration>) -> Self {
+        self.timeout = timeout;
+        self
+    }
+
+    pub fn retry(mut self, retry: RetryPolicy) -> Self {
+        self.retry = retry;
+        self
+    }
+
+    pub fn tls(mut self, tls: TlsOptions) -> Self {
+        self.tls = Some(tls);
+        self
+    }
+}
+
+/// A client of one critic server. Cheap to clone; clones share the connection.
+#[derive(Clone)]
+pub struct CriticClient {
+    inner: CriticServiceClient<Channel>,
+    auth: Option<MetadataValue<Ascii>>,
+    timeout: Option<Duration>,
+    retry: RetryPolicy,
+    url: String,
+}
+
+impl std::fmt::Debug for CriticClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CriticClient").field("url", &self.url).field("timeout", &self.timeout).finish()
+    }
+}
+
+impl CriticClient {
+    /// A client of the critic at `url` ("host:port", "http://host:port" or "https://host:port").
+    ///
+    /// The connection is made on the first call (and remade after failures), so a server that is not up
+    /// yet gives UNAVAILABLE there, which is retried.
+    pub async fn connect(url: &str, options: ClientOptions) -> Result<Self, ClientError> {
+        let tls = options.tls.clone().or_else(|| url.starts_with("https://").then(TlsOptions::default));
+        let url = if url.contains("://") {
+            url.to_string()
+        } else {
+            format!("{}://{url}", if tls.is_some() { "https" } else { "http" })
+        };
+        let mut endpoint = Endpoint::from_shared(url.clone())
+            .map_err(|e| ClientError::Config(format!("bad critic URL {url:?}: {e}")))?
+            .connect_timeout(options.connect_timeout)
+            .tcp_nodelay(true);
+        if let Some(tls) = tls {
+            let mut config = ClientTlsConfig::new();
+            config = match &tls.ca_pem {
+                Some(pem) => config.ca_certificate(Certificate::from_pem(pem)),
+                None => config.with_webpki_roots(),
+            };
+            if let Some(domain) = &tls.domain {
+                config = config.domain_name(domain.clone());
+            }
+            endpoint = endpoint.tls_config(config).map_err(|e| ClientError::Config(format!("TLS: {e}")))?;
+        }
+        let auth = match &options.token {
+            Some(token) => Some(
+                format!("Bearer {token}")
+                    .parse::<MetadataValue<Ascii>>()
+                    .map_err(|_| ClientError::Config("the token must be printable ASCII".into()))?,
+            ),
+            None => None,
+        };
+        let channel = endpoint.connect_lazy();
+        Ok(Self {
+            inner: CriticServiceClient::new(channel).max_decoding_message_size(64 << 20),
+            auth,
+            timeout: options.timeout,
+            retry: options.retry,
+            url,
+        })
+    }
+
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    /// The same client with another default deadline (e.g. for one call: `client.with_timeout(..).score(..)`).
+    pub fn with_timeout(&self, timeout: Option<Duration>) -> Self {
+        Self { timeout, ..self.clone() }
+    }
+
+    /// The same client with another retry policy.
+    pub fn with_retry(&self, retry: RetryPolicy) -> Self {
+        Self { retry, ..self.clone() }
+    }
+
+    /// The generated tonic client on the same connection, for anything the ergonomic layer does not cover.
+    pub fn grpc(&self) -> CriticServiceClient<Channel> {
+        self.inner.clone()
+    }
+
+    /// Describes the model being served.
+    pub async fn model_info(&self) -> Result<ModelInfo, ClientError> {
+        Ok(self.get_model_info_raw(pb::GetModelInfoRequest {}).await?.into())
+    }
+
+    /// Decodes the robot's active subtask.
+    pub async fn decode_subtask(&self, observation: &Observation) -> Result<DecodeResult, ClientError> {
+        let request = pb::DecodeSubtaskRequest { observation: Some(observation.to_proto()) };
+        Ok(self.decode_subtask_raw(request).await?.into())
+    }
+
+    /// Scores the candidates; decodes the subtask first when `options.subtask` is None.
+    pub async fn score(
+        &self,
+        observation: &Observation,
+        candidates: &Candidates,
+        options: &ScoreOptions,
+    ) -> Result<ScoreResult, ClientError> {
+        let request = pb::ScoreCandidatesRequest {
+            observation: Some(observation.to_proto()),
+            subtask: options.subtask.clone(),
+            candidates: Some(candidates.to_proto()),
+            valid_steps: options.valid_steps,
+            normalized: options.normalized,
+        };
+        Ok(self.score_candidates_raw(request).await?.into())
+    }
+
+    /// GetModelInfo with a proto request, with the client's deadline, retries and token.
+    pub async fn get_model_info_raw(
+        &self,
+        request: pb::GetModelInfoRequest,
+    ) -> Result<pb::GetModelInfoResponse, ClientError> {
+        self.call("GetModelInfo", request, |mut c, r| async move { c.get_model_info(r).await }).await
+    }
+
+    /// DecodeSubtask with a proto request, with the client's deadline, retries and token.
+    pub async fn decode_subtask_raw(
+        &self,
+        request: pb::DecodeSubtaskRequest,
+    ) -> Result<pb::DecodeSubtaskResponse, ClientError> {
+        self.call("DecodeSubtask", request, |mut c, r| async move { c.decode_subtask(r).await }).await
+    }
+
+    /// ScoreCandidates with a proto request, with the client's deadline, retries and token.
+    pub async fn score_candidates_raw(
+        &self,
+        request: pb::ScoreCandidatesRequest,
+    ) -> Result<pb::ScoreCandidatesResponse, ClientError> {
+        self.call("ScoreCandidates", request, |mut c, r| async move { c.score_candidates(r).await }).await
+    }
+
+    /// One RPC under the deadline (covering every try), retried with backoff on UNAVAILABLE only.
+    async fn call<Req, Resp, F, Fut>(&self, rpc: &str, request: Req, send: F) -> Result<Resp, ClientError>
+    where
+        Req: Clone,
+        F: Fn(CriticServiceClient<Channel>, tonic::Request<Req>) -> Fut,
+        Fut: Future<Output = Result<Response<Resp>, Status>>,
+    {
+        let deadline = self.timeout.map(|t| Instant::now() + t);
+        let expired = || {
+            ClientError::DeadlineExceeded(format!(
+                "{rpc}: the {:?} deadline passed before the critic answered",
+                self.timeout.unwrap_or_default()
+            ))
+        };
+        let mut attempt = 0;
+        loop {
+            let remaining = match deadline {
+                Some(d) if Instant::now() >= d => return Err(expired()),
+                Some(d) => Some(d - Instant::now()),
+                None => None,
+            };
+            let mut req = tonic::Request::new(request.clone());
+            if let Some(r) = remaining {
+                req.set_timeout(r);
+            }
+            if let Some(auth) = &self.auth {
+                req.metadata_mut().insert("authorization", auth.clone());
+            }
+            let reply = send(self.inner.clone(), req);
+            let reply = match remaining {
+                Some(r) => tokio::time::timeout(r, reply).await.map_err(|_| expired())?,
+                None => reply.await,
+            };
+            let err = match reply {
+                Ok(response) => return Ok(response.into_inner()),
+                Err(status) => ClientError::from(status),
+            };
+            if !matches!(err, ClientError::Unavailable(_)) || attempt >= self.retry.retries {
+                return Err(err);
+            }
+            let pause = self.retry.delay(attempt);
+            if deadline.is_some_and(|d| Instant::now() + pause >= d) {
+                return Err(err);
+            }
+            tokio::time::sleep(pause).await;
+            attempt += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_grows_to_its_cap_with_bounded_jitter() {
+        let policy = RetryPolicy { jitter: 0.0, ..RetryPolicy::default() };
+        let delays: Vec<u128> = (0..7).map(|i| policy.delay(i).as_millis()).collect();
+        assert_eq!(delays, vec![100, 200, 400, 800, 1600, 2000, 2000]);
+        let jittered = RetryPolicy::default();
+        for i in 0..50 {
+            let d = jittered.delay(i % 3).as_secs_f64();
+            let base = 0.1 * 2f64.powi((i % 3) as i32);
+            assert!(d <= base + 1e-9 && d >= base * 0.8 - 1e-9, "{d} vs {base}");
+        }
+    }
+
+    #[tokio::test]
+    async fn bad_options_are_config_errors() {
+        let err = CriticClient::connect("http://[not a url", ClientOptions::default()).await.unwrap_err();
+        assert!(matches!(err, ClientError::Config(_)), "{err:?}");
+        let err = CriticClient::connect("127.0.0.1:1", ClientOptions::default().token("bad\ntoken")).await.unwrap_err();
+        assert!(matches!(err, ClientError::Config(m) if m.contains("ASCII")));
+        let client = CriticClient::connect("127.0.0.1:1", ClientOptions::default()).await.unwrap();
+        assert_eq!(client.url(), "http://127.0.0.1:1");
+    }
+}
