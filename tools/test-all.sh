@@ -22,3 +22,8 @@ if [ ! -x .venv-test/bin/python ]; then
 fi
 .venv-test/bin/pip install --quiet --disable-pip-version-check -r tools/requirements-test.txt
 SEEQ_BIN="$PWD/target/debug/seeq" .venv-test/bin/python -m pytest -q tools/tests
+
+echo "== buf lint"
+bash tools/buf/lint.sh
+echo "== docker files (no engine: structure and COPY sources)"
+bash docker/check.sh
