@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use prost::Message;
 
-const PROTOS: &[&str] = &["proto/seeq/v1/critic.proto"];
+const PROTOS: &[&str] = &["proto/seeq/v1/critic.proto", "proto/seeq/v1/checkpoint.proto"];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=proto");

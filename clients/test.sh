@@ -15,5 +15,5 @@ if [ ! -x python/.venv/bin/python ]; then
 fi
 python/.venv/bin/pip install --quiet --disable-pip-version-check -r python/requirements-test.txt
 # A real (non-editable) install, as a user would do it: the tests use the installed package and its script.
-python/.venv/bin/pip install --quiet --disable-pip-version-check --no-deps --force-reinstall ./python
+python/.venv/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --force-reinstall ./python
 SEEQ_BIN="${SEEQ_BIN:-$PWD/../target/debug/seeq}" python/.venv/bin/python -m pytest -q

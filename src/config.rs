@@ -7,43 +7,64 @@ use std::path::{Path, PathBuf};
 use crate::checkpoint::{DeviceSpec, Precision};
 use crate::engine::EngineConfig;
 
-macro_rules! serve_config {
-    ($( $(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr, $env:literal; )*) => {
-        /// Serve options as given on the command line / environment, or in the config file (all optional).
+/// Options that can come from a TOML file, the environment and the command line.
+pub trait Layered: Sized + Default + serde::de::DeserializeOwned {
+    type Resolved;
+    /// Values set in `self` win over `lower`'s.
+    fn over(self, lower: Self) -> Self;
+    /// Fills what is still unset with the defaults.
+    fn resolve(self) -> Self::Resolved;
+}
+
+/// Layers CLI/env `args` over the optional TOML `file`, then the defaults.
+pub fn load_layered<A: Layered>(args: A, file: Option<&Path>) -> anyhow::Result<A::Resolved> {
+    let from_file = match file {
+        Some(path) => {
+            let text =
+                std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading config {}: {e}", path.display()))?;
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
+        }
+        None => A::default(),
+    };
+    Ok(args.over(from_file).resolve())
+}
+
+/// Declares an options struct whose fields are all optional (`$args`: clap flags with env vars, and TOML
+/// keys) and the resolved struct with defaults (`$resolved`), from one field list.
+macro_rules! layered_config {
+    ($args:ident => $resolved:ident { $( $(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr, $env:literal; )* }) => {
         #[derive(Debug, Clone, Default, clap::Args, serde::Deserialize)]
         #[serde(deny_unknown_fields)]
-        pub struct ServeArgs {
+        pub struct $args {
             $( $(#[doc = $doc])* #[arg(long, env = $env)] pub $name: Option<$ty>, )*
         }
 
-        /// Resolved serve options.
         #[derive(Debug, Clone, PartialEq, serde::Serialize)]
-        pub struct ServeConfig {
+        pub struct $resolved {
             $( $(#[doc = $doc])* pub $name: $ty, )*
         }
 
-        impl ServeArgs {
-            /// Values set here win over `lower`'s.
-            pub fn over(self, lower: ServeArgs) -> ServeArgs {
-                ServeArgs { $( $name: self.$name.or(lower.$name), )* }
+        impl $crate::config::Layered for $args {
+            type Resolved = $resolved;
+            fn over(self, lower: Self) -> Self {
+                Self { $( $name: self.$name.or(lower.$name), )* }
             }
-
-            /// Fills what is still unset with the defaults.
-            pub fn resolve(self) -> ServeConfig {
-                let defaults = ServeConfig::default();
-                ServeConfig { $( $name: self.$name.unwrap_or(defaults.$name), )* }
+            fn resolve(self) -> $resolved {
+                let defaults = $resolved::default();
+                $resolved { $( $name: self.$name.unwrap_or(defaults.$name), )* }
             }
         }
 
-        impl Default for ServeConfig {
+        impl Default for $resolved {
             fn default() -> Self {
-                ServeConfig { $( $name: $default, )* }
+                Self { $( $name: $default, )* }
             }
         }
     };
 }
+pub(crate) use layered_config;
 
-serve_config! {
+layered_config! { ServeArgs => ServeConfig {
     /// gRPC listen address.
     grpc_addr: SocketAddr = "0.0.0.0:50051".parse().unwrap(), "SEEQ_GRPC_ADDR";
     /// Prometheus metrics listen address (GET /metrics).
@@ -68,13 +89,21 @@ serve_config! {
     max_request_bytes: usize = 16 << 20, "SEEQ_MAX_REQUEST_BYTES";
     /// File of robot bearer tokens, one per line ('#' comments). Unset (and no SEEQ_ROBOT_TOKENS): no auth.
     robot_tokens_file: PathBuf = PathBuf::new(), "SEEQ_ROBOT_TOKENS_FILE";
+    /// File with the admin token(s) guarding seeq.v1.CheckpointService (checkpoint push, list, activate), one
+    /// per line ('#' comments), each at least 16 characters. Unset: that service refuses every call.
+    admin_token_file: PathBuf = PathBuf::new(), "SEEQ_ADMIN_TOKEN_FILE";
+    /// Where pushed checkpoints are staged and kept (one directory per version); empty = the system temp
+    /// dir's seeq-checkpoints.
+    checkpoint_store: PathBuf = PathBuf::new(), "SEEQ_CHECKPOINT_STORE";
+    /// Largest checkpoint payload PushCheckpoint accepts, in bytes (RESOURCE_EXHAUSTED above it).
+    max_checkpoint_bytes: u64 = 32 << 30, "SEEQ_MAX_CHECKPOINT_BYTES";
     /// TLS certificate chain (PEM). Set with tls_key to serve gRPC over TLS.
     tls_cert: PathBuf = PathBuf::new(), "SEEQ_TLS_CERT";
     /// TLS private key (PEM).
     tls_key: PathBuf = PathBuf::new(), "SEEQ_TLS_KEY";
     /// Longest wait for in-flight requests on SIGTERM/SIGINT, in seconds.
     drain_timeout_s: u64 = 30, "SEEQ_DRAIN_TIMEOUT_S";
-}
+}}
 
 /// Env var holding robot tokens directly (comma-separated), as an alternative to robot_tokens_file.
 pub const ROBOT_TOKENS_ENV: &str = "SEEQ_ROBOT_TOKENS";
@@ -105,6 +134,15 @@ impl ServeConfig {
     /// The checkpoint to serve, None for the built-in demo.
     pub fn checkpoint_spec(&self) -> Option<&str> {
         Some(self.checkpoint.as_str()).filter(|s| !s.is_empty())
+    }
+
+    /// The checkpoint store directory (checkpoint_store, or <temp dir>/seeq-checkpoints when empty).
+    pub fn checkpoint_store_dir(&self) -> PathBuf {
+        if self.checkpoint_store.as_os_str().is_empty() {
+            std::env::temp_dir().join("seeq-checkpoints")
+        } else {
+            self.checkpoint_store.clone()
+        }
     }
 
     pub fn tls(&self) -> Option<(&Path, &Path)> {

@@ -60,6 +60,7 @@ impl Preset {
                 norm_clip: 1.25,
                 max_task_tokens: 128,
                 network: "target".into(),
+                subtask_conditioning: true,
                 demo: self == Preset::Demo,
             },
         }

@@ -12,8 +12,6 @@ pub enum InputError {
     TaskTooLong { tokens: usize, max: usize },
     #[error("subtask: {tokens} tokens, the limit is {max}")]
     SubtaskTooLong { tokens: usize, max: usize },
-    #[error("subtask: must not be empty when given (omit it to have the critic decode it)")]
-    EmptySubtask,
     #[error("images: unknown camera {camera:?}; this model's cameras are {known:?}")]
     UnknownCamera { camera: String, known: Vec<String> },
     #[error("images: camera {camera:?} is given twice")]

@@ -16,5 +16,6 @@ pub mod model;
 pub mod preprocess;
 pub mod proto;
 pub mod server;
+pub mod train;
 
 pub use error::{Error, InputError, Result};

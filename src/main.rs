@@ -29,6 +29,10 @@ fn main() -> anyhow::Result<()> {
             let reports = runtime.block_on(seeq::cli::bench::run(args.clone()))?;
             seeq::cli::bench::print(&args, &reports);
         }
+        Command::Train { config, args } => {
+            let config = seeq::config::load_layered(args, config.as_deref())?;
+            seeq::train::trainer::Trainer::new(config)?.run()?;
+        }
         Command::Score { model, request } => {
             let loaded = model.load()?;
             let out = seeq::cli::score::run(&loaded, &request)?;

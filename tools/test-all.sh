@@ -12,9 +12,9 @@ fi
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
-cargo clippy --all-targets --locked -- -D warnings
+cargo clippy --workspace --all-targets --locked -- -D warnings
 echo "== cargo test"
-cargo test --all-targets --locked
+cargo test --workspace --all-targets --locked
 
 echo "== python tools tests"
 if [ ! -x .venv-test/bin/python ]; then
@@ -27,3 +27,5 @@ echo "== buf lint"
 bash tools/buf/lint.sh
 echo "== docker files (no engine: structure and COPY sources)"
 bash docker/check.sh
+echo "== clients: buf breaking, Python client, steering proxy, contract tests"
+SEEQ_BIN="$PWD/target/debug/seeq" bash clients/test.sh

@@ -41,6 +41,15 @@ pub enum Command {
     /// Fleet load generator: K robots replanning at R Hz against a server (or, with no --target, an
     /// in-process server with and without batching, side by side).
     Bench(bench::BenchArgs),
+    /// Finetune a critic on a LeRobot v2.1 dataset (TD-BoN + next-token loss by default) and push its
+    /// checkpoints to a running server.
+    Train {
+        /// TOML config file (see config/train.toml); CLI flags and env vars override it.
+        #[arg(long, env = "SEEQ_TRAIN_CONFIG")]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        args: crate::train::config::TrainArgs,
+    },
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {
         #[command(flatten)]

@@ -189,6 +189,11 @@ pub struct SeeqConfig {
     /// or `online`.
     #[serde(default = "SeeqConfig::default_network")]
     pub network: String,
+    /// Whether the action tokens and the CLS see the subtask (SeeQ: yes). False for the paper's ablations
+    /// that keep the subtask for the next-token loss but hide it from the value (and shift the action and
+    /// CLS positions back as if it were absent).
+    #[serde(default = "SeeqConfig::default_subtask_conditioning")]
+    pub subtask_conditioning: bool,
     /// True only for the built-in random demo model.
     #[serde(default)]
     pub demo: bool,
@@ -209,6 +214,9 @@ impl SeeqConfig {
     }
     fn default_network() -> String {
         "target".into()
+    }
+    fn default_subtask_conditioning() -> bool {
+        true
     }
 }
 

@@ -61,8 +61,15 @@ pub struct Prefix {
     hidden: Tensor,
     /// Valid prefix tokens per row (images + text).
     lens: Vec<usize>,
+    /// Image tokens per row: where the text starts.
+    text_starts: Vec<usize>,
+    /// `[BOS] + enc(task + " ")` length per row.
+    task_lens: Vec<usize>,
     /// Per row: Some(ids) when the subtask is known (given, or decoded and appended with its "\n").
     subtasks: Vec<Option<Vec<u32>>>,
+    /// Cache columns holding each row's subtask tokens and "\n", hidden from the value when the model is
+    /// not subtask-conditioned.
+    subtask_columns: Vec<Vec<usize>>,
     decoded: Vec<bool>,
 }
 
@@ -220,6 +227,7 @@ impl Critic {
 
         let mut rows = Vec::with_capacity(batch.len());
         let mut flags = Vec::with_capacity(batch.len());
+        let mut text_starts = Vec::with_capacity(batch.len());
         let (mut image_index, mut text_offset) = (0, 0);
         for (input, text) in batch.iter().zip(&texts) {
             if input.images.len() != cameras {
@@ -235,8 +243,9 @@ impl Critic {
             }
             parts.push(text_embeds.narrow(0, text_offset, text.len())?);
             text_offset += text.len();
-            let bidirectional =
-                parts[..parts.len() - 1].iter().map(|p| p.dim(0)).sum::<Result<usize>>()? + input.task_ids.len();
+            let image_tokens = parts[..parts.len() - 1].iter().map(|p| p.dim(0)).sum::<Result<usize>>()?;
+            text_starts.push(image_tokens);
+            let bidirectional = image_tokens + input.task_ids.len();
             let mut row_flags = vec![Token::BIDIRECTIONAL; bidirectional];
             row_flags.resize(bidirectional + text.len() - input.task_ids.len(), Token::CAUSAL);
             rows.push(Tensor::cat(&parts, 0)?);
@@ -244,11 +253,17 @@ impl Critic {
         }
         let empty = self.gemma.empty_cache(batch.len());
         let (hidden, cache) = self.forward_rows(&rows, &flags, &empty)?;
+        let lens: Vec<usize> = rows.iter().map(|r| r.dim(0)).collect::<Result<_>>()?;
+        let task_lens: Vec<usize> = batch.iter().map(|b| b.task_ids.len()).collect();
+        let subtask_columns = (0..batch.len()).map(|r| (text_starts[r] + task_lens[r]..lens[r]).collect()).collect();
         Ok(Prefix {
             cache,
             hidden,
-            lens: rows.iter().map(|r| r.dim(0)).collect::<Result<_>>()?,
+            lens,
+            text_starts,
+            task_lens,
             subtasks: batch.iter().map(|b| b.subtask_ids.clone()).collect(),
+            subtask_columns,
             decoded: vec![false; batch.len()],
         })
     }
@@ -308,6 +323,12 @@ impl Critic {
             let embeds = self.gemma.embed_text(&Tensor::new(ids.as_slice(), &self.device)?)?.unsqueeze(1)?;
             let flags: Vec<RowTokens> =
                 feed.iter().map(|f| RowTokens::single(vec![Token { ar: true, valid: f.is_some() }])).collect();
+            let column = prefix.cache.valid().first().map_or(0, Vec::len);
+            for (r, f) in feed.iter().enumerate() {
+                if f.is_some() {
+                    prefix.subtask_columns[r].push(column);
+                }
+            }
             let layout = Layout::build(prefix.cache.valid(), &flags).map_err(candle_core::Error::wrap)?;
             let (hidden, cache) = self.forward_layout(&embeds, &layout, &prefix.cache)?;
             prefix.cache = cache;
@@ -330,11 +351,19 @@ impl Critic {
     /// Scores every row's candidates in one suffix pass against the prefix cache. Each candidate is one
     /// segment `[valid action tokens][CLS]`; the segments of all candidates of all robots run together.
     pub fn score(&self, prefix: &Prefix, candidates: &[Option<&Candidates>]) -> Result<Vec<Option<Vec<f32>>>> {
-        if candidates.len() != prefix.subtasks.len() {
-            candle_core::bail!("{} candidate sets for a prefix of {} rows", candidates.len(), prefix.subtasks.len());
-        }
         if candidates.iter().all(Option::is_none) {
             return Ok(vec![None; candidates.len()]);
+        }
+        let q: Vec<f32> = self.score_tensor(prefix, candidates)?.to_dtype(DType::F32)?.to_vec1()?;
+        let mut q = q.into_iter();
+        Ok(candidates.iter().map(|c| c.map(|c| q.by_ref().take(c.actions.dim(0).unwrap_or(0)).collect())).collect())
+    }
+
+    /// Q-values [total candidates] of every row's candidates, in row order, as a tensor (differentiable
+    /// when the weights are trainable).
+    pub fn score_tensor(&self, prefix: &Prefix, candidates: &[Option<&Candidates>]) -> Result<Tensor> {
+        if candidates.len() != prefix.subtasks.len() {
+            candle_core::bail!("{} candidate sets for a prefix of {} rows", candidates.len(), prefix.subtasks.len());
         }
         if let Some(row) = (0..candidates.len()).find(|&r| candidates[r].is_some() && prefix.subtasks[r].is_none()) {
             candle_core::bail!("row {row} has candidates but no subtask: decode before scoring");
@@ -361,7 +390,16 @@ impl Critic {
             seg[c.valid_steps] = Token::CAUSAL;
             flags.push(RowTokens { segments: vec![seg; n] });
         }
-        let layout = self.layout(&prefix.cache, &flags)?;
+        // Without subtask conditioning the value reads the prefix as if the subtask were absent.
+        let mut context = prefix.cache.valid().to_vec();
+        if !self.cfg.seeq.subtask_conditioning {
+            for (valid, columns) in context.iter_mut().zip(&prefix.subtask_columns) {
+                for &c in columns {
+                    valid[c] = false;
+                }
+            }
+        }
+        let layout = Layout::build(&context, &flags).map_err(candle_core::Error::wrap)?;
         let embeds = self.pad_rows(&rows, layout.new_len)?;
         let (hidden, _) = self.forward_layout(&embeds, &layout, &prefix.cache)?;
         // Gather every candidate's CLS hidden state, then one q_head call.
@@ -375,10 +413,30 @@ impl Critic {
         }
         let flat = hidden.reshape(((), self.cfg.hidden_size()))?;
         let cls_hidden = flat.index_select(&Tensor::new(cls_index.as_slice(), &self.device)?, 0)?;
-        let q: Vec<f32> =
-            self.heads.q_head.forward(&cls_hidden)?.squeeze(D::Minus1)?.to_dtype(DType::F32)?.to_vec1()?;
-        let mut q = q.into_iter();
-        Ok(candidates.iter().map(|c| c.map(|c| q.by_ref().take(c.actions.dim(0).unwrap_or(0)).collect())).collect())
+        self.heads.q_head.forward(&cls_hidden)?.squeeze(D::Minus1)
+    }
+
+    /// Teacher-forced next-token loss on every row's (given) subtask and its "\n": the mean NLL over a row's
+    /// tokens, averaged over rows. The first subtask token is predicted at the last task token.
+    pub fn subtask_nll(&self, prefix: &Prefix) -> Result<Tensor> {
+        let p_max = prefix.hidden.dim(1)?;
+        let (mut index, mut targets, mut weights) = (Vec::new(), Vec::new(), Vec::new());
+        let rows = prefix.subtasks.iter().filter(|s| s.is_some()).count().max(1) as f32;
+        for (r, subtask) in prefix.subtasks.iter().enumerate() {
+            let Some(subtask) = subtask else { continue };
+            let first = prefix.text_starts[r] + prefix.task_lens[r] - 1;
+            for (k, &target) in subtask.iter().chain([&self.tokens.newline]).enumerate() {
+                index.push((r * p_max + first + k) as u32);
+                targets.push(target);
+                weights.push(1.0 / ((subtask.len() + 1) as f32 * rows));
+            }
+        }
+        let hidden = prefix.hidden.reshape(((), self.cfg.hidden_size()))?;
+        let hidden = hidden.index_select(&Tensor::new(index.as_slice(), &self.device)?, 0)?;
+        let log_probs = candle_nn::ops::log_softmax(&self.gemma.logits(&hidden)?.to_dtype(DType::F32)?, D::Minus1)?;
+        let picked = log_probs.gather(&Tensor::new(targets.as_slice(), &self.device)?.unsqueeze(1)?, 1)?.squeeze(1)?;
+        let weights = Tensor::new(weights.as_slice(), &self.device)?;
+        (picked * weights)?.sum_all()?.neg()
     }
 
     /// Scores each candidate of one observation with its own full forward pass over the whole sequence

@@ -8,23 +8,29 @@ use candle_nn::{Embedding, Linear, VarBuilder};
 use super::config::TextConfig;
 use super::ops;
 
-/// Gemma RMSNorm: x / rms(x) * (1 + w). The (1 + w) is formed once at load.
+/// Gemma RMSNorm: x / rms(x) * (1 + w). For inference the (1 + w) is formed once at load; a trainable
+/// weight changes under the optimizer, so it is shifted on every pass instead.
 #[derive(Debug, Clone)]
 pub struct GemmaRmsNorm {
-    shifted_weight: Tensor,
+    weight: Tensor,
+    shifted: Option<Tensor>,
     eps: f64,
 }
 
 impl GemmaRmsNorm {
     pub fn load(vb: VarBuilder, size: usize, eps: f64) -> Result<Self> {
         let weight = vb.get(size, "weight")?;
-        Ok(Self { shifted_weight: (weight + 1.0)?, eps })
+        let shifted = if weight.track_op() { None } else { Some((&weight + 1.0)?) };
+        Ok(Self { weight, shifted, eps })
     }
 }
 
 impl Module for GemmaRmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ops::rms_norm(x, &self.shifted_weight, self.eps)
+        match &self.shifted {
+            Some(w) => ops::rms_norm(x, w, self.eps),
+            None => ops::rms_norm(x, &(&self.weight + 1.0)?, self.eps),
+        }
     }
 }
 

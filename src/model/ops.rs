@@ -21,7 +21,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
         Some(m) => scores.broadcast_add(m)?,
         None => scores,
     };
-    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    let probs = if tracked(&[&scores]) { candle_nn::ops::softmax(&scores, D::Minus1)? } else { candle_nn::ops::softmax_last_dim(&scores)? };
+    let probs = probs.to_dtype(v.dtype())?;
     let probs = probs.reshape((b, kv_heads, group * t, l))?;
     probs.matmul(&v.contiguous()?)?.reshape((b, heads, t, d))
 }
@@ -37,13 +38,39 @@ pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64, dtype: DType
     Ok((freqs.cos()?.to_dtype(dtype)?.contiguous()?, freqs.sin()?.to_dtype(dtype)?.contiguous()?))
 }
 
-/// Applies rotate-half RoPE (transformers' and openpi's convention) to [b, heads, t, head_dim].
-pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin)
+// candle's fused softmax / rope / rms-norm / layer-norm kernels have no backward pass. When gradients are tracked
+// (training: the weights are `Var`s) the same maths runs as differentiable tensor ops instead; inference
+// keeps the fused kernels.
+fn tracked(tensors: &[&Tensor]) -> bool {
+    tensors.iter().any(|t| t.track_op())
 }
 
-/// Gemma's RMSNorm multiplies by (1 + weight); the weight is stored as in the checkpoint and shifted once
-/// at load (see `GemmaRmsNorm`).
-pub fn rms_norm(x: &Tensor, shifted_weight: &Tensor, eps: f64) -> Result<Tensor> {
-    candle_nn::ops::rms_norm(&x.contiguous()?, shifted_weight, eps as f32)
+/// Applies rotate-half RoPE (transformers' and openpi's convention) to [b, heads, t, head_dim], with
+/// tables [b, t, head_dim / 2].
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !tracked(&[x]) {
+        return candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin);
+    }
+    let half = x.dim(D::Minus1)? / 2;
+    let (x1, x2) = (x.narrow(D::Minus1, 0, half)?, x.narrow(D::Minus1, half, half)?);
+    let (cos, sin) = (cos.unsqueeze(1)?, sin.unsqueeze(1)?);
+    let first = (x1.broadcast_mul(&cos)? - x2.broadcast_mul(&sin)?)?;
+    let second = (x2.broadcast_mul(&cos)? + x1.broadcast_mul(&sin)?)?;
+    Tensor::cat(&[first, second], D::Minus1)
+}
+
+/// RMSNorm with `weight` applied as is (Gemma's (1 + w) is formed by the caller).
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    if tracked(&[x, weight]) {
+        return candle_nn::ops::rms_norm_slow(x, weight, eps as f32);
+    }
+    candle_nn::ops::rms_norm(&x.contiguous()?, weight, eps as f32)
+}
+
+/// LayerNorm with weight and bias.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if tracked(&[x, weight, bias]) {
+        return candle_nn::ops::layer_norm_slow(x, weight, bias, eps as f32);
+    }
+    candle_nn::ops::layer_norm(&x.contiguous()?, weight, bias, eps as f32)
 }

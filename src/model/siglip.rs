@@ -1,10 +1,29 @@
 //! SigLIP vision tower (no pooling head) and the PaliGemma projector.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use super::config::VisionConfig;
 use super::ops;
+
+#[derive(Debug, Clone)]
+struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    fn load(vb: VarBuilder, size: usize, eps: f64) -> Result<Self> {
+        Ok(Self { weight: vb.get(size, "weight")?, bias: vb.get(size, "bias")?, eps })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
 
 #[derive(Debug, Clone)]
 struct Attention {
@@ -79,7 +98,7 @@ impl VisionTower {
         let patch_embedding =
             candle_nn::conv2d(cfg.num_channels, h, cfg.patch_size, conv_cfg, vb.pp("embeddings.patch_embedding"))?;
         let position_embedding = vb.pp("embeddings.position_embedding").get((cfg.tokens_per_image(), h), "weight")?;
-        let ln = |name: &str, vb: &VarBuilder| candle_nn::layer_norm(h, cfg.layer_norm_eps, vb.pp(name));
+        let ln = |name: &str, vb: &VarBuilder| LayerNorm::load(vb.pp(name), h, cfg.layer_norm_eps);
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| {
                 let vb = vb.pp(format!("encoder.layers.{i}"));

@@ -62,13 +62,11 @@ impl Prompt {
         Ok(ids)
     }
 
-    /// `enc(subtask)`, without the "\n" the critic appends itself.
+    /// `enc(subtask)`, without the "\n" the critic appends itself. An empty subtask is valid (the critic
+    /// can decode one, and a robot sends back what it decoded).
     pub fn subtask_ids(&self, subtask: &str) -> Result<Vec<u32>, InputError> {
         let subtask = clean(subtask);
-        if subtask.is_empty() {
-            return Err(InputError::EmptySubtask);
-        }
-        let ids = self.encode(&subtask);
+        let ids = if subtask.is_empty() { Vec::new() } else { self.encode(&subtask) };
         if ids.len() > self.max_task_tokens {
             return Err(InputError::SubtaskTooLong { tokens: ids.len(), max: self.max_task_tokens });
         }

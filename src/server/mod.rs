@@ -2,6 +2,7 @@
 //! lifecycle: bind, load and warm up the model (NOT_SERVING meanwhile), SERVING, then on SIGTERM/SIGINT
 //! NOT_SERVING, stop accepting, drain in-flight requests, exit.
 
+pub mod admin;
 pub mod auth;
 pub mod critic;
 pub mod metrics;
@@ -57,8 +58,9 @@ pub fn model_version(critic: &LoadedCritic) -> String {
     }
 }
 
-/// One decode + score through the model, so the first robot does not pay for lazy allocations.
-fn warm_up(critic: &LoadedCritic) -> crate::Result<()> {
+/// One decode + score through the model, so the first robot does not pay for lazy allocations. Returns its
+/// output (checkpoint pushes check that its Q-values are finite).
+pub(crate) fn warm_up(critic: &LoadedCritic) -> crate::Result<Vec<crate::model::CriticOutput>> {
     let cfg = &critic.config;
     let size = cfg.vision_config.image_size;
     let gray = candle_core::Tensor::zeros((3, size, size), candle_core::DType::F32, &candle_core::Device::Cpu)?;
@@ -73,8 +75,7 @@ fn warm_up(critic: &LoadedCritic) -> crate::Result<()> {
         subtask_ids: None,
         candidates: Some(Candidates { actions, valid_steps: cfg.seeq.action_horizon }),
     };
-    critic.critic.run(&[input])?;
-    Ok(())
+    Ok(critic.critic.run(&[input])?)
 }
 
 fn robot_tokens(config: &ServeConfig) -> anyhow::Result<Vec<String>> {
@@ -104,12 +105,24 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let tokens = Tokens::new(&robot_tokens(&config)?, &[]);
+    let robots = robot_tokens(&config)?;
+    let admins = if config.admin_token_file.as_os_str().is_empty() {
+        Vec::new()
+    } else {
+        admin::read_admin_tokens(&config.admin_token_file)?
+    };
+    // Robot auth stays off without robot tokens; when it is on, the admin token is accepted too.
+    let tokens = if robots.is_empty() { Tokens::default() } else { Tokens::new(&robots, &admins) };
     if tokens.enabled() {
         tracing::info!(robot_tokens = tokens.robot_count(), "bearer-token auth is on");
     }
     let engine = Engine::start(config.engine());
     let slot = Arc::new(ModelSlot::default());
+    let admin_config = admin::AdminConfig::from_serve(&config);
+    if !admins.is_empty() {
+        tracing::info!(store = %admin_config.store.display(), "checkpoint push is on (seeq.v1.CheckpointService)");
+    }
+    let checkpoints = admin::service(admin_config, slot.clone(), &robots, &admins)?;
     let api = CriticApi { engine, slot: slot.clone(), max_request_bytes: config.max_request_bytes };
     // tonic's own decode limit is a memory guard above ours, so that oversize requests get our
     // INVALID_ARGUMENT naming the limit rather than a transport error.
@@ -146,6 +159,7 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection)
         .add_service(critic)
+        .add_service(checkpoints)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain_signal);
     tracing::info!(%addr, "gRPC listening (NOT_SERVING until the model is warmed up)");
 

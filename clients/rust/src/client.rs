@@ -273,6 +273,10 @@ impl CriticClient {
             };
             let err = match reply {
                 Ok(response) => return Ok(response.into_inner()),
+                // tonic enforces the grpc-timeout it sends, racing the timer above: same deadline, same error.
+                Err(status) if status.code() == tonic::Code::Cancelled && status.message() == "Timeout expired" => {
+                    return Err(expired())
+                }
                 Err(status) => ClientError::from(status),
             };
             if !matches!(err, ClientError::Unavailable(_)) || attempt >= self.retry.retries {

@@ -1,0 +1,117 @@
+//! `seeq train` configuration: every key of `config/train.toml` is also a flag and an env var
+//! (CLI > env > file > default).
+
+use std::path::PathBuf;
+
+use crate::checkpoint::DeviceSpec;
+use crate::config::layered_config;
+
+use super::objective::Objective;
+
+/// Which weights the optimiser updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trainable {
+    /// Everything (the paper's setting).
+    #[default]
+    Full,
+    /// Everything but the SigLIP vision tower.
+    FreezeVision,
+    /// Only the SeeQ heads (action projection, value token, Q head): CPU-sized runs.
+    Heads,
+}
+
+layered_config! { TrainArgs => TrainConfig {
+    /// LeRobot v2.1 dataset directory.
+    dataset: PathBuf = PathBuf::new(), "SEEQ_TRAIN_DATASET";
+    /// Checkpoint to start from (directory or hub id); empty = the built-in demo model.
+    init: String = String::new(), "SEEQ_TRAIN_INIT";
+    /// Output directory: checkpoints/step-NNNNNN/ and resume/.
+    out: PathBuf = PathBuf::from("runs/seeq"), "SEEQ_TRAIN_OUT";
+    /// Optimiser steps.
+    steps: usize = 1000, "SEEQ_TRAIN_STEPS";
+    /// seeq-td-bon, subtask-sarsa, task-mc, task-td-bon, ntp-no-conditioning or neither.
+    objective: Objective = Objective::SeeqTdBon, "SEEQ_TRAIN_OBJECTIVE";
+    /// Transitions per step (the paper finetunes with 128).
+    batch_size: usize = 8, "SEEQ_TRAIN_BATCH_SIZE";
+    /// Peak learning rate (finetuning: 5e-6).
+    lr: f64 = 5e-6, "SEEQ_TRAIN_LR";
+    /// Final learning rate of the cosine schedule (finetuning: 5e-7).
+    lr_end: f64 = 5e-7, "SEEQ_TRAIN_LR_END";
+    /// Linear warm-up steps (finetuning: 0; pretraining: 1000).
+    warmup_steps: usize = 0, "SEEQ_TRAIN_WARMUP_STEPS";
+    /// AdamW decoupled weight decay.
+    weight_decay: f64 = 1e-6, "SEEQ_TRAIN_WEIGHT_DECAY";
+    /// Global gradient-norm clip.
+    grad_clip: f64 = 1.0, "SEEQ_TRAIN_GRAD_CLIP";
+    /// EMA rate of the target network.
+    ema_tau: f64 = 0.005, "SEEQ_TRAIN_EMA_TAU";
+    /// Weight of the next-token loss, for objectives that use it (lambda).
+    ntp_weight: f64 = 0.1, "SEEQ_TRAIN_NTP_WEIGHT";
+    /// Discounts are defined at this rate (Hz), whatever the dataset's fps.
+    reference_hz: f64 = 150.0, "SEEQ_TRAIN_REFERENCE_HZ";
+    /// full, freeze-vision or heads.
+    trainable: Trainable = Trainable::Full, "SEEQ_TRAIN_TRAINABLE";
+    /// Norm-stats embodiment of the dataset's actions; empty = the checkpoint's only embodiment.
+    embodiment: String = String::new(), "SEEQ_TRAIN_EMBODIMENT";
+    /// Dataset column of absolute EEF actions.
+    action_column: String = "action".into(), "SEEQ_TRAIN_ACTION_COLUMN";
+    /// Dataset column of the current EEF state.
+    state_column: String = "observation.state".into(), "SEEQ_TRAIN_STATE_COLUMN";
+    /// Per-frame subtask annotation column.
+    subtask_column: String = "subtask_annotation".into(), "SEEQ_TRAIN_SUBTASK_COLUMN";
+    /// Camera mapping `critic_camera=dataset_feature,...`; empty = features named observation.images.<camera>.
+    cameras: String = String::new(), "SEEQ_TRAIN_CAMERAS";
+    /// Server to push checkpoints to (host:port); empty = no pushes.
+    push: String = String::new(), "SEEQ_TRAIN_PUSH";
+    /// File holding the server's admin token.
+    admin_token_file: PathBuf = PathBuf::new(), "SEEQ_TRAIN_ADMIN_TOKEN_FILE";
+    /// Push (and save) every this many steps; 0 = only at the end.
+    push_every: usize = 0, "SEEQ_TRAIN_PUSH_EVERY";
+    /// Log every this many steps.
+    log_every: usize = 10, "SEEQ_TRAIN_LOG_EVERY";
+    /// Seed of the sampler.
+    seed: u64 = 0, "SEEQ_TRAIN_SEED";
+    /// cpu, cuda or cuda:N.
+    device: DeviceSpec = DeviceSpec::Cpu, "SEEQ_TRAIN_DEVICE";
+}}
+
+impl TrainConfig {
+    /// The camera mapping as the dataset reader takes it.
+    pub fn camera_map(&self) -> anyhow::Result<Vec<(String, String)>> {
+        self.cameras
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(|pair| {
+                pair.split_once('=')
+                    .map(|(c, f)| (c.trim().to_string(), f.trim().to_string()))
+                    .ok_or_else(|| anyhow::anyhow!("cameras: expected critic_camera=dataset_feature, got {pair:?}"))
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::load_layered;
+
+    #[test]
+    fn the_shipped_train_config_documents_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/train.toml");
+        let cfg = load_layered(TrainArgs::default(), Some(&path)).unwrap();
+        assert_eq!(cfg, TrainConfig::default());
+    }
+
+    #[test]
+    fn camera_pairs_parse() {
+        let cfg = TrainConfig {
+            cameras: "base_0_rgb=observation.images.top, left_wrist_0_rgb=observation.images.left".into(),
+            ..Default::default()
+        };
+        assert_eq!(cfg.camera_map().unwrap()[1], ("left_wrist_0_rgb".into(), "observation.images.left".into()));
+        let bad = TrainConfig { cameras: "oops".into(), ..Default::default() };
+        assert!(bad.camera_map().is_err());
+    }
+}

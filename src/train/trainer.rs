@@ -1,0 +1,478 @@
+//! The training loop: sample transitions, compute TD targets with the EMA target network (best-of-N over the
+//! cached candidates, the data's next chunk, or the Monte-Carlo return), regress the online network's Q onto
+//! them with the teacher-forced next-token loss, save checkpoints in the project format and push them.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::chunks::{chunk_at, subtask_end, valid_steps, ACTION_DIM};
+use super::config::{TrainConfig, Trainable};
+use super::dataset::{CachedCandidates, DatasetSpec, LeRobotDataset};
+use super::objective::{transition, Backup, Clock, ObjectiveSpec, Scope, Transition};
+use super::optim::{ema_update, AdamW, AdamWParams, CosineSchedule};
+use crate::model::checkpoint::{CONFIG_FILE, NORM_STATS_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
+use crate::model::{CheckpointConfig, CheckpointFiles, Critic, CriticInput, TensorPrefixes};
+use crate::preprocess::{ImageData, Preprocessor, RawCandidates, RawObservation};
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    pub step: usize,
+    pub td_loss: f64,
+    pub ntp_loss: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+}
+
+/// A sample: frame `frame` of episode `episode` (indices into the dataset's episode list).
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    episode: usize,
+    frame: usize,
+}
+
+pub struct Trainer {
+    cfg: TrainConfig,
+    spec: ObjectiveSpec,
+    clock: Clock,
+    dataset: LeRobotDataset,
+    candidates: HashMap<usize, CachedCandidates>,
+    samples: Vec<Sample>,
+    files: CheckpointFiles,
+    model_cfg: CheckpointConfig,
+    preprocessor: Preprocessor,
+    embodiment: String,
+    online: Critic,
+    target: Critic,
+    online_vars: Vec<(String, Var)>,
+    target_vars: Vec<(String, Var)>,
+    frozen: HashMap<String, Tensor>,
+    opt: AdamW,
+    schedule: CosineSchedule,
+    rng: ChaCha8Rng,
+    step: usize,
+    device: Device,
+}
+
+fn resume_dir(out: &Path) -> PathBuf {
+    out.join("resume")
+}
+
+/// Whether `name` is updated under `mode`.
+fn is_trainable(name: &str, mode: Trainable, prefixes: &TensorPrefixes) -> bool {
+    match mode {
+        Trainable::Full => true,
+        Trainable::FreezeVision => !name.starts_with(&format!("{}.", prefixes.vision)),
+        Trainable::Heads => name.starts_with("seeq."),
+    }
+}
+
+impl Trainer {
+    pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
+        let device = cfg.device.open()?;
+        let spec = {
+            let mut s = cfg.objective.spec();
+            if s.ntp_weight > 0.0 {
+                s.ntp_weight = cfg.ntp_weight;
+            }
+            s
+        };
+        let init = match cfg.init.as_str() {
+            "" => crate::demo::builtin_demo_dir()?.display().to_string(),
+            spec => spec.to_string(),
+        };
+        let files = CheckpointFiles::resolve(&init)?;
+        let mut model_cfg = files.read_config()?;
+        model_cfg.seeq.subtask_conditioning = spec.subtask_conditioning;
+        model_cfg.seeq.network = "target".into();
+        model_cfg.seeq.demo = false;
+        let preprocessor = Preprocessor::load(&files, &model_cfg)?;
+        let embodiment = match (cfg.embodiment.as_str(), preprocessor.norm_stats().embodiments().as_slice()) {
+            ("", [only]) => only.clone(),
+            ("", known) => bail!("set `embodiment`: the checkpoint has norm stats for {known:?}"),
+            (e, _) => {
+                preprocessor.norm_stats().get(e)?;
+                e.to_string()
+            }
+        };
+
+        let mut ds_spec = DatasetSpec::new(&cfg.dataset);
+        ds_spec.action_column = cfg.action_column.clone();
+        ds_spec.state_column = cfg.state_column.clone();
+        ds_spec.subtask_column = cfg.subtask_column.clone();
+        for (camera, feature) in cfg.camera_map()? {
+            ds_spec = ds_spec.with_camera(camera, feature);
+        }
+        let dataset =
+            LeRobotDataset::open(&ds_spec).with_context(|| format!("opening dataset {}", cfg.dataset.display()))?;
+        if dataset.action_dim != model_cfg.seeq.action_dim || model_cfg.seeq.action_dim != ACTION_DIM {
+            bail!("dataset actions are {}-D, the critic's are {}-D", dataset.action_dim, model_cfg.seeq.action_dim);
+        }
+        let samples: Vec<Sample> = dataset
+            .episodes
+            .iter()
+            .enumerate()
+            .flat_map(|(e, ep)| {
+                (0..ep.len())
+                    .filter(move |&f| spec.scope == Scope::Task || ep.subtask[f].is_some())
+                    .map(move |frame| Sample { episode: e, frame })
+            })
+            .collect();
+        if samples.is_empty() {
+            bail!("the dataset has no usable frames (subtask objectives need subtask annotations)");
+        }
+        let mut candidates = HashMap::new();
+        if spec.backup == Backup::BestOfN {
+            for (e, ep) in dataset.episodes.iter().enumerate() {
+                let cached = dataset.candidates(e)?.with_context(|| {
+                    format!(
+                        "objective {:?} needs cached base-policy candidates for episode {} ({})",
+                        cfg.objective,
+                        ep.index,
+                        dataset.candidates_path(ep.index).display()
+                    )
+                })?;
+                cached.expect_horizon(model_cfg.seeq.action_horizon)?;
+                candidates.insert(e, cached);
+            }
+        }
+
+        // Weights: trainable ones become Vars (online) with an EMA copy (target); frozen ones are shared.
+        let mut weights = HashMap::new();
+        for file in &files.weights {
+            for (name, t) in candle_core::safetensors::load(file, &device)? {
+                weights.insert(name, t.to_dtype(DType::F32)?);
+            }
+        }
+        let prefixes = TensorPrefixes::detect(|n| weights.contains_key(n)).map_err(anyhow::Error::msg)?;
+        let (mut online_map, mut target_map) = (HashMap::new(), HashMap::new());
+        let (mut online_vars, mut target_vars, mut frozen) = (Vec::new(), Vec::new(), HashMap::new());
+        for (name, t) in weights {
+            if is_trainable(&name, cfg.trainable, &prefixes) {
+                let (online, target) = (Var::from_tensor(&t)?, Var::from_tensor(&t)?);
+                online_map.insert(name.clone(), online.as_tensor().clone());
+                target_map.insert(name.clone(), target.as_detached_tensor());
+                online_vars.push((name.clone(), online));
+                target_vars.push((name, target));
+            } else {
+                online_map.insert(name.clone(), t.clone());
+                target_map.insert(name.clone(), t.clone());
+                frozen.insert(name, t);
+            }
+        }
+        online_vars.sort_by(|a, b| a.0.cmp(&b.0));
+        target_vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let tokens = preprocessor.prompt().special_tokens();
+        let online =
+            Critic::load(VarBuilder::from_tensors(online_map, DType::F32, &device), &prefixes, &model_cfg, tokens)?;
+        let target =
+            Critic::load(VarBuilder::from_tensors(target_map, DType::F32, &device), &prefixes, &model_cfg, tokens)?;
+        let params = AdamWParams { weight_decay: cfg.weight_decay, ..Default::default() };
+        let opt = AdamW::new(online_vars.clone(), params)?;
+        let schedule = CosineSchedule { peak: cfg.lr, end: cfg.lr_end, warmup: cfg.warmup_steps, total: cfg.steps };
+        let clock = Clock { reference_hz: cfg.reference_hz, chunk_seconds: model_cfg.seeq.chunk_seconds };
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut trainer = Self {
+            cfg,
+            spec,
+            clock,
+            dataset,
+            candidates,
+            samples,
+            files,
+            model_cfg,
+            preprocessor,
+            embodiment,
+            online,
+            target,
+            online_vars,
+            target_vars,
+            frozen,
+            opt,
+            schedule,
+            rng,
+            step: 0,
+            device,
+        };
+        trainer.try_resume()?;
+        tracing::info!(
+            samples = trainer.samples.len(),
+            episodes = trainer.dataset.episodes.len(),
+            trainable = trainer.online_vars.len(),
+            objective = ?trainer.cfg.objective,
+            start_step = trainer.step,
+            "training"
+        );
+        Ok(trainer)
+    }
+
+    pub fn step_index(&self) -> usize {
+        self.step
+    }
+
+    /// The online network (what gradients update).
+    pub fn online(&self) -> &Critic {
+        &self.online
+    }
+
+    /// The EMA target network (what checkpoints hold).
+    pub fn target(&self) -> &Critic {
+        &self.target
+    }
+
+    pub fn preprocessor(&self) -> &Preprocessor {
+        &self.preprocessor
+    }
+
+    /// The critic input for `sample` with `actions` ([n, horizon, 14] deltas, `valid` steps) as candidates.
+    fn input(&self, sample: Sample, actions: &[f32], n: usize, valid: usize) -> anyhow::Result<CriticInput> {
+        let ep = &self.dataset.episodes[sample.episode];
+        let images = self.dataset.frame_images(sample.episode, sample.frame)?;
+        let obs = RawObservation {
+            task: &ep.task,
+            embodiment: &self.embodiment,
+            images: images.iter().map(|(c, b)| (c.as_str(), ImageData::Encoded(b))).collect(),
+        };
+        let subtask = ep.subtask_text(&self.dataset.subtasks, sample.frame).unwrap_or("");
+        let raw = RawCandidates {
+            count: n,
+            steps: self.model_cfg.seeq.action_horizon,
+            dims: ACTION_DIM,
+            values: actions,
+            valid_steps: Some(valid),
+            normalized: false,
+        };
+        Ok(self.preprocessor.prepare(&obs, Some(subtask), Some(&raw))?)
+    }
+
+    fn transition(&self, sample: Sample) -> Transition {
+        let ep = &self.dataset.episodes[sample.episode];
+        let boundary = match self.spec.scope {
+            Scope::Subtask => subtask_end(&ep.subtask, sample.frame),
+            Scope::Task => ep.len(),
+        };
+        transition(&self.spec, &self.clock, ep.fps, sample.frame, boundary)
+    }
+
+    /// TD targets for a batch, with the target network.
+    fn targets(&self, batch: &[Sample]) -> anyhow::Result<Vec<f64>> {
+        let horizon = self.model_cfg.seeq.action_horizon;
+        let transitions: Vec<Transition> = batch.iter().map(|&s| self.transition(s)).collect();
+        let mut inputs = Vec::new();
+        for (s, t) in batch.iter().zip(&transitions) {
+            let Some((next, _)) = t.bootstrap else { continue };
+            let ep = &self.dataset.episodes[s.episode];
+            let next_sample = Sample { episode: s.episode, frame: next };
+            let valid = valid_steps(ep.fps, self.clock.chunk_seconds, horizon, ep.len() - next);
+            inputs.push(match self.spec.backup {
+                Backup::BestOfN => {
+                    let cached = &self.candidates[&s.episode];
+                    self.input(next_sample, cached.frame(next), cached.num_candidates, valid)?
+                }
+                Backup::NextAction => {
+                    let chunk = chunk_at(ep, next, horizon, self.clock.chunk_seconds)?;
+                    self.input(next_sample, &chunk.actions, 1, chunk.valid_steps)?
+                }
+                Backup::MonteCarlo => unreachable!("Monte-Carlo transitions never bootstrap"),
+            });
+        }
+        let mut next_q = if inputs.is_empty() { Vec::new() } else { self.target.run(&inputs)? }.into_iter();
+        transitions
+            .iter()
+            .map(|t| {
+                let q = match t.bootstrap {
+                    Some(_) => {
+                        let out = next_q.next().expect("one output per bootstrapped transition");
+                        let q = out.q_values.unwrap_or_default();
+                        Some(q.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64)
+                    }
+                    None => None,
+                };
+                Ok(t.target(q))
+            })
+            .collect()
+    }
+
+    /// One optimiser step on a random batch.
+    pub fn train_step(&mut self) -> anyhow::Result<StepStats> {
+        let horizon = self.model_cfg.seeq.action_horizon;
+        let batch: Vec<Sample> =
+            (0..self.cfg.batch_size).map(|_| self.samples[self.rng.random_range(0..self.samples.len())]).collect();
+        let targets = self.targets(&batch)?;
+        let inputs = batch
+            .iter()
+            .map(|&s| {
+                let chunk = chunk_at(&self.dataset.episodes[s.episode], s.frame, horizon, self.clock.chunk_seconds)?;
+                self.input(s, &chunk.actions, 1, chunk.valid_steps)
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let prefix = self.online.prefill(&inputs)?;
+        let candidates: Vec<_> = inputs.iter().map(|i| i.candidates.as_ref()).collect();
+        let q = self.online.score_tensor(&prefix, &candidates)?;
+        let y = Tensor::new(targets.iter().map(|&v| v as f32).collect::<Vec<_>>().as_slice(), &self.device)?;
+        let td = (q - y)?.sqr()?.mean_all()?;
+        let (loss, ntp) = if self.spec.ntp_weight > 0.0 {
+            let ntp = self.online.subtask_nll(&prefix)?;
+            ((&td + (&ntp * self.spec.ntp_weight)?)?, Some(ntp))
+        } else {
+            (td.clone(), None)
+        };
+        let grads = loss.backward()?;
+        let lr = self.schedule.lr(self.step);
+        let grad_norm = self.opt.step(&grads, lr, self.cfg.grad_clip)?;
+        let pairs: Vec<(Var, Tensor)> = self
+            .target_vars
+            .iter()
+            .zip(&self.online_vars)
+            .map(|((_, t), (_, o))| (t.clone(), o.as_tensor().clone()))
+            .collect();
+        ema_update(&pairs, self.cfg.ema_tau)?;
+        self.step += 1;
+        Ok(StepStats {
+            step: self.step,
+            td_loss: td.to_scalar::<f32>()? as f64,
+            ntp_loss: ntp.map(|n| n.to_scalar::<f32>()).transpose()?.unwrap_or(0.0) as f64,
+            lr,
+            grad_norm,
+        })
+    }
+
+    /// Tensors of the target network by checkpoint name.
+    fn target_tensors(&self) -> HashMap<String, Tensor> {
+        self.target_vars
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .chain(self.frozen.iter().map(|(n, t)| (n.clone(), t.clone())))
+            .collect()
+    }
+
+    /// Writes the target network as a checkpoint directory `out/checkpoints/<version>` and returns it.
+    pub fn save_checkpoint(&self) -> anyhow::Result<(String, PathBuf)> {
+        let run = self.cfg.out.file_name().map_or("seeq".into(), |n| n.to_string_lossy().into_owned());
+        let version = format!("{run}-step-{:06}", self.step);
+        let dir = self.cfg.out.join("checkpoints").join(&version);
+        let staging = dir.with_extension("partial");
+        let _ = std::fs::remove_dir_all(&staging);
+        std::fs::create_dir_all(&staging)?;
+        candle_core::safetensors::save(&self.target_tensors(), staging.join(WEIGHTS_FILE))?;
+        std::fs::write(staging.join(CONFIG_FILE), serde_json::to_string_pretty(&self.model_cfg)? + "\n")?;
+        std::fs::copy(&self.files.tokenizer, staging.join(TOKENIZER_FILE))?;
+        std::fs::copy(&self.files.norm_stats, staging.join(NORM_STATS_FILE))?;
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&staging, &dir)?;
+        self.save_resume()?;
+        Ok((version, dir))
+    }
+
+    /// Online and target networks, optimiser moments and the step, so a restarted run continues exactly.
+    fn save_resume(&self) -> anyhow::Result<()> {
+        let dir = resume_dir(&self.cfg.out);
+        let staging = dir.with_extension("partial");
+        let _ = std::fs::remove_dir_all(&staging);
+        std::fs::create_dir_all(&staging)?;
+        let vars =
+            |v: &[(String, Var)]| v.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect::<HashMap<_, _>>();
+        candle_core::safetensors::save(&vars(&self.online_vars), staging.join("online.safetensors"))?;
+        candle_core::safetensors::save(&vars(&self.target_vars), staging.join("target.safetensors"))?;
+        self.opt.save_state(&staging.join("optimizer.safetensors"))?;
+        let state =
+            serde_json::json!({"step": self.step, "objective": self.cfg.objective, "trainable": self.cfg.trainable});
+        std::fs::write(staging.join("state.json"), state.to_string())?;
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&staging, &dir)?;
+        Ok(())
+    }
+
+    fn try_resume(&mut self) -> anyhow::Result<()> {
+        let dir = resume_dir(&self.cfg.out);
+        let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else { return Ok(()) };
+        let state: serde_json::Value = serde_json::from_str(&text)?;
+        if state["objective"] != serde_json::json!(self.cfg.objective)
+            || state["trainable"] != serde_json::json!(self.cfg.trainable)
+        {
+            bail!("{} holds a run with a different objective or trainable set; use another `out`", dir.display());
+        }
+        let step = state["step"].as_u64().context("resume state without a step")? as usize;
+        let load = |file: &str| candle_core::safetensors::load(dir.join(file), &self.device);
+        for (file, vars) in [("online.safetensors", &self.online_vars), ("target.safetensors", &self.target_vars)] {
+            let saved = load(file)?;
+            for (name, var) in vars {
+                var.set(saved.get(name).with_context(|| format!("{file} lacks {name}"))?)?;
+            }
+        }
+        self.opt.restore(&load("optimizer.safetensors")?, step)?;
+        self.step = step;
+        self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(step as u64));
+        tracing::info!(step, dir = %dir.display(), "resumed");
+        Ok(())
+    }
+
+    /// Trains to `steps`, saving and pushing every `push_every` steps and at the end. Pushes run in the
+    /// background with retries; a server that cannot be reached is logged, never fatal.
+    pub fn run(&mut self) -> anyhow::Result<Vec<StepStats>> {
+        let runtime = tokio::runtime::Runtime::new()?;
+        let mut pushes: Vec<tokio::task::JoinHandle<()>> = Vec::new();
+        let admin_token = match self.cfg.admin_token_file.as_os_str().is_empty() {
+            true => String::new(),
+            false => crate::server::auth::read_token_file(&self.cfg.admin_token_file)?
+                .into_iter()
+                .next()
+                .context("the admin token file is empty")?,
+        };
+        let mut history = Vec::new();
+        let started = Instant::now();
+        let first = self.step;
+        while self.step < self.cfg.steps {
+            let stats = self.train_step()?;
+            if self.cfg.log_every > 0 && (stats.step % self.cfg.log_every == 0 || stats.step == 1) {
+                let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64();
+                tracing::info!(
+                    step = stats.step,
+                    td = stats.td_loss,
+                    ntp = stats.ntp_loss,
+                    lr = stats.lr,
+                    grad_norm = stats.grad_norm,
+                    steps_per_s = rate,
+                    "train"
+                );
+            }
+            history.push(stats);
+            let at_push = self.cfg.push_every > 0 && self.step.is_multiple_of(self.cfg.push_every);
+            if at_push || self.step == self.cfg.steps {
+                let (version, dir) = self.save_checkpoint()?;
+                tracing::info!(%version, dir = %dir.display(), "saved checkpoint");
+                if !self.cfg.push.is_empty() {
+                    let (target, token) = (self.cfg.push.clone(), admin_token.clone());
+                    let previous = pushes.pop();
+                    pushes.push(runtime.spawn(async move {
+                        if let Some(p) = previous {
+                            let _ = p.await;
+                        }
+                        match super::push::push_checkpoint(&target, &token, &dir, &version, &super::push::RetryPolicy::default()).await {
+                            Ok(receipt) => tracing::info!(version = %receipt.version, activated = receipt.activated, "pushed checkpoint"),
+                            Err(e) => tracing::warn!(%version, "push failed, training goes on: {e:#}"),
+                        }
+                    }));
+                }
+            }
+        }
+        let secs = started.elapsed().as_secs_f64();
+        tracing::info!(
+            steps = self.step - first,
+            seconds = secs,
+            steps_per_s = (self.step - first) as f64 / secs,
+            "training done"
+        );
+        for p in pushes {
+            runtime.block_on(p)?;
+        }
+        Ok(history)
+    }
+}
