@@ -272,7 +272,7 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
     let limit = 2_000_000u64;
     let t = Admin::start(&["--max-checkpoint-bytes", &limit.to_string()]).await;
     let (q0, _) = t.scored().await;
-    let good = push::archive_bytes(&shifted(0.25).path().to_path_buf()).unwrap();
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
     let sha = sha_hex(&good);
     let n = good.len() as u64;
     let half = &good[..good.len() / 2];
@@ -429,7 +429,40 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         let list = t.list().await;
         assert_eq!(list.checkpoints.len(), 1, "{what}: {list:?}");
         assert!(!t.store.join("bad").exists(), "{what}");
+        assert_eq!(t.staging_entries(), 0, "{what}: the staging directory is left behind");
     }
+
+    // One push at a time: while one is uploading, another push or an activation is refused with ABORTED.
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let mut first = messages("step-0", &good).into_iter();
+    tx.send(first.next().unwrap()).await.unwrap();
+    let mut client = admin.clone();
+    let slow = tokio::spawn(async move {
+        client.push_checkpoint(auth(tokio_stream::wrappers::ReceiverStream::new(rx), Some(ADMIN))).await
+    });
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while t.staging_entries() == 0 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let busy = "the push of version step-0 is in progress; one push or activation at a time: retry after it finishes";
+    let second = push_messages(&mut admin, messages("step-00", &good)).await.unwrap_err();
+    assert_eq!((second.code(), second.message()), (Code::Aborted, busy));
+    let activate = pb::ActivateCheckpointRequest { version: "checkpoint".into() };
+    let activation = admin.activate_checkpoint(auth(activate, Some(ADMIN))).await;
+    assert_eq!(activation.unwrap().into_inner().previous_version, "", "activating the active version is a no-op");
+    let activate = pb::ActivateCheckpointRequest { version: "nope".into() };
+    let err = admin.activate_checkpoint(auth(activate, Some(ADMIN))).await.unwrap_err();
+    assert_eq!(err.code(), Code::Aborted, "{err:?}");
+    for message in first {
+        tx.send(message).await.unwrap();
+    }
+    drop(tx);
+    let reply = slow.await.unwrap().expect("the first push completes").into_inner();
+    assert_eq!((reply.version.as_str(), reply.previous_version.as_str()), ("step-0", "checkpoint"));
+    assert_q_moved(&t.scored().await.0, &q0, 0.25);
+    let back = pb::ActivateCheckpointRequest { version: "checkpoint".into() };
+    admin.activate_checkpoint(auth(back, Some(ADMIN))).await.unwrap();
+    assert!(max_abs_diff(&t.scored().await.0, &q0) < 1e-6);
 
     // An upload interrupted mid-stream (the trainer's connection dies) is discarded, and the next push goes
     // through.
@@ -472,7 +505,7 @@ async fn robots_scoring_through_swaps_see_no_failure() {
     let (ok, failed) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let robots: Vec<_> = (0..3)
         .map(|r| {
-            let (t, stop, ok, failed) = (t.clone(), stop.clone(), ok.clone(), failed.clone());
+            let (t, stop, ok, failed, q0) = (t.clone(), stop.clone(), ok.clone(), failed.clone(), q0.clone());
             tokio::spawn(async move {
                 let mut client = t.server.client().await;
                 let mut versions = std::collections::BTreeSet::new();
@@ -481,8 +514,17 @@ async fn robots_scoring_through_swaps_see_no_failure() {
                     let request = auth(score_request(&t.fx, CASE, &format!("robot-{r}")), Some(ROBOT));
                     match client.score_candidates(request).await {
                         Ok(reply) => {
-                            ok.fetch_add(1, Ordering::Relaxed);
-                            versions.insert(reply.into_inner().model_version);
+                            // Each answer comes whole from the model it names.
+                            let reply = reply.into_inner();
+                            let delta = if reply.model_version == "under-load" { 0.5 } else { 0.0 };
+                            let want: Vec<f32> = q0.iter().map(|q| q + delta).collect();
+                            if max_abs_diff(&reply.q_values, &want) < 1e-4 {
+                                ok.fetch_add(1, Ordering::Relaxed);
+                            } else {
+                                eprintln!("robot-{r}: {} answered {:?}", reply.model_version, reply.q_values);
+                                failed.fetch_add(1, Ordering::Relaxed);
+                            }
+                            versions.insert(reply.model_version);
                         }
                         Err(e) => {
                             eprintln!("robot-{r}: {e:?}");
@@ -640,4 +682,48 @@ async fn a_server_that_never_answers_is_bounded_by_the_attempt_timeout() {
     assert_eq!((e.attempts, e.retryable), (2, true), "{err}");
     assert!(started.elapsed() < Duration::from_secs(10), "{:?}", started.elapsed());
     drop(silent);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn push_checkpoint_speaks_tls_and_waits_for_a_server_that_is_still_starting() {
+    let dir = tempfile::tempdir().unwrap();
+    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let (cert_path, key_path) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    std::fs::write(&cert_path, cert.cert.pem()).unwrap();
+    std::fs::write(&key_path, cert.signing_key.serialize_pem()).unwrap();
+    let token_file = dir.path().join("admin-token");
+    std::fs::write(&token_file, ADMIN).unwrap();
+    let (grpc_port, metrics_port) = (free_port(), free_port());
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_seeq"))
+        .args(["serve", "--checkpoint", fixture_checkpoint().to_str().unwrap()])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{grpc_port}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{metrics_port}"),
+        ])
+        .args(["--tls-cert", cert_path.to_str().unwrap(), "--tls-key", key_path.to_str().unwrap()])
+        .args(["--admin-token-file", token_file.to_str().unwrap()])
+        .args(["--checkpoint-store", dir.path().join("store").to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .env_remove("SEEQ_ROBOT_TOKENS")
+        .spawn()
+        .unwrap();
+    let v2 = shifted(0.5);
+    let options = PushOptions {
+        tls_ca_pem: Some(cert.cert.pem().into_bytes()),
+        tls_domain: Some("localhost".into()),
+        ..Default::default()
+    };
+    // Pushed right away: refused connections and UNAVAILABLE (loading) are retried until it serves.
+    let policy = RetryPolicy { max_attempts: 200, max_backoff: Duration::from_millis(200), ..quick(200) };
+    let target = format!("https://127.0.0.1:{grpc_port}");
+    let pushed = push::push_checkpoint_with(&target, ADMIN, v2.path(), "over-tls", &policy, &options).await;
+    let plaintext =
+        push::push_checkpoint(&format!("127.0.0.1:{grpc_port}"), ADMIN, v2.path(), "plain", &quick(1)).await;
+    let _ = child.kill();
+    let _ = child.wait();
+    let receipt = pushed.unwrap();
+    assert!(receipt.activated, "{receipt:?}");
+    assert!(plaintext.is_err(), "a plaintext client cannot push to a TLS server");
 }

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use seeq::train::chunks::{self, ACTION_DIM};
 use seeq::train::dataset::{DatasetSpec, LeRobotDataset};
+use seeq::train::objective::{transition, Clock, Objective};
 use seeq::train::synthetic::{write_synthetic_dataset, SyntheticSpec, PLACEHOLDER_SUBTASK};
 use serde_json::Value;
 
@@ -136,6 +137,15 @@ fn episodes_spread_over_chunk_folders() {
     // Global `index` continues across episodes (read back through the info totals).
     assert_eq!(ds.info.total_frames, 60);
     assert_eq!(ds.info.total_episodes, 3);
+
+    // RoboCOIN's discarded episodes are skipped, even when their files are gone.
+    std::fs::remove_file(dir.path().join("data/chunk-000/episode_000001.parquet")).unwrap();
+    let err = open_err(&DatasetSpec::new(dir.path()));
+    assert!(err.contains("episode_000001.parquet"), "{err}");
+    edit_json(&dir.path().join("meta/info.json"), |v| v["discarded_episode_indices"] = serde_json::json!([1]));
+    let ds = open(dir.path());
+    assert_eq!(ds.episodes.iter().map(|e| e.index).collect::<Vec<_>>(), [0, 2]);
+    assert_eq!(ds.frame_images(1, 3).unwrap().len(), 3);
 }
 
 #[test]
@@ -196,13 +206,20 @@ fn chunks_on_written_data() {
         // A horizon of 60 (downstream) at 50 fps still has 50 valid steps.
         assert_eq!(chunks::chunk_at(ep, 0, 60, 1.0).unwrap().valid_steps, valid);
 
-        let tr = chunks::episode_transition(ep, 20, 1.0).unwrap();
-        assert_eq!(tr.next_frame, 20 + fps as usize);
-        assert!(tr.next_in_episode);
-        assert_eq!(tr.subtask, ep.subtask[20]);
-        assert_eq!(tr.subtask_end, chunks::subtask_end(&ep.subtask, 20));
-        assert!(ep.subtask[tr.subtask_end] != ep.subtask[20]);
-        assert!((tr.seconds_to_subtask_end - (tr.subtask_end - 20) as f64 / fps as f64).abs() < 1e-12);
+        // The TD timeline on the real data: the subtask boundary, and the frame a bootstrap reads.
+        let end = chunks::subtask_end(&ep.subtask, 20);
+        assert!(end > 20 && ep.subtask[end] != ep.subtask[20]);
+        assert!(ep.subtask[20..end].iter().all(|s| *s == ep.subtask[20]));
+        let spec = Objective::SeeqTdBon.spec();
+        let clock = Clock { reference_hz: 150.0, chunk_seconds: 1.0 };
+        let t = transition(&spec, &clock, ep.fps, 20, end);
+        match t.bootstrap {
+            Some((next, _)) => assert!(end > 20 + fps as usize && next == 20 + fps as usize),
+            None => assert!(
+                end <= 20 + fps as usize
+                    && (t.reward - 0.999f64.powf(150.0 * (end - 20) as f64 / fps as f64)).abs() < 1e-12
+            ),
+        }
     }
 }
 

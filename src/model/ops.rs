@@ -21,7 +21,11 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
         Some(m) => scores.broadcast_add(m)?,
         None => scores,
     };
-    let probs = if tracked(&[&scores]) { candle_nn::ops::softmax(&scores, D::Minus1)? } else { candle_nn::ops::softmax_last_dim(&scores)? };
+    let probs = if tracked(&[&scores]) {
+        candle_nn::ops::softmax(&scores, D::Minus1)?
+    } else {
+        candle_nn::ops::softmax_last_dim(&scores)?
+    };
     let probs = probs.to_dtype(v.dtype())?;
     let probs = probs.reshape((b, kv_heads, group * t, l))?;
     probs.matmul(&v.contiguous()?)?.reshape((b, heads, t, d))

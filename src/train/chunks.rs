@@ -13,7 +13,7 @@
 //!
 //! "round" is round-half-to-even, as Python's `round`, so 12.5 steps round to 12 as in the reference code.
 
-use anyhow::{anyhow, bail, ensure, Result};
+use anyhow::{anyhow, ensure, Result};
 
 use super::dataset::Episode;
 
@@ -180,63 +180,11 @@ pub fn chunk_at(episode: &Episode, t: usize, horizon: usize, chunk_seconds: f64)
 // ---------------------------------------------------------------------------------------------------------
 // The TD timeline.
 
-/// The frame one chunk after `t`: `t + round(fps * T)` (it may lie past the episode end).
-pub fn next_frame(t: usize, fps: f64, chunk_seconds: f64) -> usize {
-    t + steps_per_chunk(fps, chunk_seconds)
-}
-
 /// End of the subtask active at frame `t`: the first later frame whose annotation differs from frame t's, or
 /// the episode length when the annotation does not change again.
 pub fn subtask_end(subtask: &[Option<usize>], t: usize) -> usize {
     let Some(current) = subtask.get(t) else { return subtask.len() };
     subtask[t + 1..].iter().position(|s| s != current).map_or(subtask.len(), |i| t + 1 + i)
-}
-
-/// Seconds from frame `from` to frame `to` at `fps`.
-pub fn seconds_between(from: usize, to: usize, fps: f64) -> f64 {
-    (to as f64 - from as f64) / fps
-}
-
-/// What the TD objective needs to know about frame `t`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Transition {
-    pub frame: usize,
-    /// `t + round(fps * T)`: the frame the bootstrap target is evaluated at.
-    pub next_frame: usize,
-    /// `next_frame` lies inside the episode (a bootstrap observation exists).
-    pub next_in_episode: bool,
-    /// The subtask index active at t (None: unannotated).
-    pub subtask: Option<usize>,
-    /// First frame after t with a different subtask annotation, or the episode length.
-    pub subtask_end: usize,
-    /// Seconds from t to `subtask_end`.
-    pub seconds_to_subtask_end: f64,
-    /// The active subtask ends within the TD window (`subtask_end <= next_frame`): the transition is terminal,
-    /// with its reward discounted over `seconds_to_subtask_end`.
-    pub subtask_ends_in_window: bool,
-}
-
-/// The timeline of frame `t` of an episode with per-frame `subtask` annotations recorded at `fps`.
-pub fn transition(subtask: &[Option<usize>], fps: f64, t: usize, chunk_seconds: f64) -> Result<Transition> {
-    if t >= subtask.len() {
-        bail!("frame {t} is past the episode end ({} frames)", subtask.len());
-    }
-    let next = next_frame(t, fps, chunk_seconds);
-    let end = subtask_end(subtask, t);
-    Ok(Transition {
-        frame: t,
-        next_frame: next,
-        next_in_episode: next < subtask.len(),
-        subtask: subtask[t],
-        subtask_end: end,
-        seconds_to_subtask_end: seconds_between(t, end, fps),
-        subtask_ends_in_window: end <= next,
-    })
-}
-
-/// [`transition`] for frame `t` of `episode`.
-pub fn episode_transition(episode: &Episode, t: usize, chunk_seconds: f64) -> Result<Transition> {
-    transition(&episode.subtask, episode.fps, t, chunk_seconds).map_err(|e| anyhow!("episode {}: {e:#}", episode.index))
 }
 
 #[cfg(test)]
@@ -295,24 +243,12 @@ mod tests {
         let state: Vec<f32> = vec![0.1, 0.2, 0.3, 0.05, -0.1, 0.2, 0.9, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.1];
         let action: Vec<f32> = vec![0.2, 0.1, 0.5, 0.1, 0.2, 0.3, 0.25, 1.5, 2.0, 2.0, 0.1, 0.2, 0.3, 0.75];
         let d = delta_action(&action, &state).unwrap();
-        let expect = [
-            0.1,
-            -0.1,
-            0.2,
-            -0.0111931111,
-            0.303897146,
-            0.0957581308,
-            0.25, // left
-            0.5,
-            0.0,
-            -1.0,
-            0.1,
-            0.2,
-            0.3,
-            0.75, // right (state rotation is identity)
-        ];
-        for (i, (g, e)) in d.iter().zip(expect).enumerate() {
-            assert!((g - e).abs() < 1e-6, "dim {i}: {g} != {e}");
+        // Left: position difference, the scipy case above, absolute grip. Right: the state's rotation is the
+        // identity, so the rotation delta is the action's own angles.
+        let left: [f64; 7] = [0.1, -0.1, 0.2, -0.0111931111, 0.303897146, 0.0957581308, 0.25];
+        let right: [f64; 7] = [0.5, 0.0, -1.0, 0.1, 0.2, 0.3, 0.75];
+        for (i, (g, e)) in d.iter().zip(left.iter().chain(&right)).enumerate() {
+            assert!((*g as f64 - e).abs() < 1e-6, "dim {i}: {g} != {e}");
         }
         assert!(delta_action(&action[..13], &state).is_err());
     }
@@ -373,31 +309,5 @@ mod tests {
         assert_eq!(subtask_end(&s, 5), 7);
         assert_eq!(subtask_end(&s, 7), 8);
         assert_eq!(subtask_end(&s, 8), 8);
-    }
-
-    #[test]
-    fn transitions_at_30_and_50_fps() {
-        // 120 frames: subtask 0 for frames 0..45, subtask 1 for 45..120.
-        let s: Vec<Option<usize>> = (0..120).map(|i| Some(usize::from(i >= 45))).collect();
-        let t30 = transition(&s, 30.0, 10, 1.0).unwrap();
-        assert_eq!(t30.next_frame, 40);
-        assert!(t30.next_in_episode);
-        assert_eq!(t30.subtask_end, 45);
-        assert!((t30.seconds_to_subtask_end - 35.0 / 30.0).abs() < 1e-12);
-        assert!(!t30.subtask_ends_in_window);
-
-        let t50 = transition(&s, 50.0, 10, 1.0).unwrap();
-        assert_eq!(t50.next_frame, 60);
-        assert_eq!(t50.subtask_end, 45);
-        assert!((t50.seconds_to_subtask_end - 0.7).abs() < 1e-12);
-        assert!(t50.subtask_ends_in_window);
-
-        // Near the end: the next frame falls outside the episode, the subtask ends at the episode end.
-        let last = transition(&s, 30.0, 100, 1.0).unwrap();
-        assert_eq!(last.next_frame, 130);
-        assert!(!last.next_in_episode);
-        assert_eq!(last.subtask_end, 120);
-        assert!(last.subtask_ends_in_window);
-        assert!(transition(&s, 30.0, 120, 1.0).is_err());
     }
 }

@@ -113,6 +113,9 @@ pub struct DatasetInfo {
     #[serde(default)]
     pub video_path: Option<String>,
     pub features: BTreeMap<String, FeatureInfo>,
+    /// RoboCOIN: episodes listed in `meta/episodes.jsonl` that were dropped in quality control; skipped.
+    #[serde(default)]
+    pub discarded_episode_indices: Vec<usize>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -153,8 +156,8 @@ pub struct Episode {
     pub timestamps: Vec<f64>,
     /// The episode's parquet file.
     pub data_file: PathBuf,
-    /// First row of each parquet row group, ascending (for lazy image reads).
-    row_group_starts: Vec<usize>,
+    /// First row of each parquet row group of `data_file`, ascending (images are read a row group at a time).
+    pub row_group_starts: Vec<usize>,
 }
 
 impl Episode {
@@ -250,7 +253,7 @@ impl LeRobotDataset {
         let root = spec.root.clone();
         let info_path = root.join(INFO_PATH);
         let info: DatasetInfo = serde_json::from_str(&read_text(&info_path)?)
-            .with_context(|| format!("{}: not a LeRobot info.json", info_path.display()))?;
+            .map_err(|e| anyhow!("{}: not a LeRobot info.json: {e}", info_path.display()))?;
         if !info.codebase_version.is_empty() && !info.codebase_version.starts_with("v2.") {
             bail!(
                 "{}: codebase_version {:?}; this reader reads LeRobot v2.x datasets (per-episode parquet files)",
@@ -270,6 +273,7 @@ impl LeRobotDataset {
         let tasks: BTreeMap<usize, String> =
             read_jsonl::<TaskLine>(&root.join(TASKS_PATH))?.into_iter().map(|t| (t.task_index, t.task)).collect();
         let mut lines = read_jsonl::<EpisodeLine>(&root.join(EPISODES_PATH))?;
+        lines.retain(|e| !info.discarded_episode_indices.contains(&e.episode_index));
         lines.sort_by_key(|e| e.episode_index);
         if let Some(w) = lines.windows(2).find(|w| w[0].episode_index == w[1].episode_index) {
             bail!("{}: episode_index {} is listed twice", root.join(EPISODES_PATH).display(), w[0].episode_index);
@@ -299,7 +303,7 @@ impl LeRobotDataset {
                     ("episode_index", TemplateValue::Int(line.episode_index)),
                 ],
             )
-            .with_context(|| format!("{}: data_path {:?}", info_path.display(), info.data_path))?;
+            .map_err(|e| anyhow!("{}: data_path {:?}: {e}", info_path.display(), info.data_path))?;
             let file = root.join(rel);
             let episode = read_episode(&file, line, fps, &columns, &tasks, &subtasks, subtasks_path.exists())?;
             episodes.push(episode);
@@ -349,7 +353,7 @@ impl LeRobotDataset {
         if !path.exists() {
             return Ok(None);
         }
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = std::fs::read(&path).map_err(|e| anyhow!("reading {}: {e}", path.display()))?;
         let tensors = safetensors::SafeTensors::deserialize(&bytes)
             .map_err(|e| anyhow!("{}: not a safetensors file: {e}", path.display()))?;
         let view = tensors.tensor(CANDIDATES_TENSOR).map_err(|_| {
@@ -462,7 +466,7 @@ impl LeRobotDataset {
             for feature in &features {
                 let field = column(&row, feature).ok_or_else(|| missing_column(file, feature))?;
                 let image = image_bytes(field, &self.root, file.parent())
-                    .with_context(|| format!("{}: column {feature:?}, frame {}", file.display(), first + i))?;
+                    .map_err(|e| anyhow!("{}: column {feature:?}, frame {}: {e:#}", file.display(), first + i))?;
                 cams.push(image);
             }
             out.push(cams);
@@ -481,7 +485,7 @@ pub fn candidates_path(root: &Path, episode_index: usize) -> PathBuf {
 
 fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path)
-        .with_context(|| format!("reading {} (is this a LeRobot v2.1 dataset?)", path.display()))
+        .map_err(|e| anyhow!("reading {}: {e} (is this a LeRobot v2.1 dataset?)", path.display()))
 }
 
 fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
@@ -489,7 +493,7 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}", path.display(), i + 1)))
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| anyhow!("{} line {}: {e}", path.display(), i + 1)))
         .collect()
 }
 
@@ -654,8 +658,8 @@ struct Columns<'a> {
 }
 
 fn open_parquet(path: &Path) -> Result<SerializedFileReader<File>> {
-    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    SerializedFileReader::new(file).with_context(|| format!("{}: not a parquet file", path.display()))
+    let file = File::open(path).map_err(|e| anyhow!("opening {}: {e}", path.display()))?;
+    SerializedFileReader::new(file).map_err(|e| anyhow!("{}: not a parquet file: {e}", path.display()))
 }
 
 fn has_column(reader: &SerializedFileReader<File>, name: &str) -> bool {

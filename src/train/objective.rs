@@ -86,7 +86,7 @@ impl Clock {
 
     /// Frames one chunk spans at `fps`: round(fps * T).
     pub fn window(&self, fps: f64) -> usize {
-        (fps * self.chunk_seconds).round() as usize
+        super::chunks::steps_per_chunk(fps, self.chunk_seconds)
     }
 }
 

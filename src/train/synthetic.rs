@@ -139,31 +139,77 @@ impl Default for SyntheticSpec {
     }
 }
 
+/// One episode's recorded signals, in the dataset's own (absolute) representation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeData {
+    /// Index into [`SyntheticSpec::tasks`].
+    pub task: usize,
+    /// Absolute 14-D EEF states per frame.
+    pub states: Vec<Vec<f32>>,
+    /// Absolute 14-D EEF actions per frame.
+    pub actions: Vec<Vec<f32>>,
+    /// Active subtask per frame (index into [`SyntheticSpec::subtasks`]).
+    pub subtask: Vec<usize>,
+}
+
+/// The smooth random episodes `spec` describes.
+pub fn synthetic_episodes(spec: &SyntheticSpec) -> Vec<EpisodeData> {
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let fps = spec.fps as f64;
+    spec.episode_lengths
+        .iter()
+        .enumerate()
+        .map(|(e, &n)| {
+            let motion = Motion::random(&mut rng);
+            EpisodeData {
+                task: spec.task_of(e),
+                states: (0..n).map(|i| motion.pose(i as f64 / fps, i as f64 / n as f64)).collect(),
+                actions: (0..n).map(|i| motion.pose((i + 1) as f64 / fps, (i + 1) as f64 / n as f64)).collect(),
+                subtask: (0..n).map(|i| spec.subtask_at(e, i)).collect(),
+            }
+        })
+        .collect()
+}
+
 /// Writes the dataset described by `spec` into `root` (created if needed).
 pub fn write_synthetic_dataset(root: &Path, spec: &SyntheticSpec) -> Result<()> {
-    ensure!(spec.fps > 0, "fps must be positive");
-    ensure!(!spec.episode_lengths.is_empty(), "at least one episode is needed");
     ensure!(spec.episode_lengths.iter().all(|n| *n > 0), "episodes need at least one frame");
-    ensure!(!spec.tasks.is_empty(), "at least one task is needed");
     ensure!(spec.subtasks.len() >= 2, "at least two subtasks are needed");
+    write_episodes(root, spec, &synthetic_episodes(spec))
+}
+
+/// Writes `episodes` as a LeRobot v2.1 dataset into `root`, with `spec`'s frame rate, cameras (images
+/// encode each frame's progress through its episode), tasks, subtasks, layout and candidates.
+/// `spec.episode_lengths` is not used: the episodes carry their own lengths.
+pub fn write_episodes(root: &Path, spec: &SyntheticSpec, episodes: &[EpisodeData]) -> Result<()> {
+    ensure!(spec.fps > 0, "fps must be positive");
+    ensure!(!episodes.is_empty(), "at least one episode is needed");
+    ensure!(!spec.tasks.is_empty(), "at least one task is needed");
+    ensure!(!spec.subtasks.is_empty(), "at least one subtask is needed");
     ensure!(spec.chunks_size > 0 && spec.rows_per_group > 0, "chunks_size and rows_per_group must be positive");
     ensure!(spec.image_size > 0, "image_size must be positive");
     let placeholder = spec.subtasks.len();
     let fps = spec.fps as f64;
 
-    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed.wrapping_add(1));
     let mut global_index = 0i64;
     let mut episodes_lines = Vec::new();
     let mut stats_lines = Vec::new();
-    for (e, &n) in spec.episode_lengths.iter().enumerate() {
-        let motion = Motion::random(&mut rng);
-        let states: Vec<Vec<f32>> = (0..n).map(|i| motion.pose(i as f64 / fps, i as f64 / n as f64)).collect();
-        let actions: Vec<Vec<f32>> =
-            (0..n).map(|i| motion.pose((i + 1) as f64 / fps, (i + 1) as f64 / n as f64)).collect();
-        let subtask: Vec<Vec<i32>> = (0..n)
-            .map(|i| {
+    for (e, episode) in episodes.iter().enumerate() {
+        let n = episode.states.len();
+        ensure!(
+            n > 0 && episode.actions.len() == n && episode.subtask.len() == n,
+            "episode {e}: states, actions and subtasks need the same non-zero length"
+        );
+        ensure!(episode.task < spec.tasks.len(), "episode {e}: task {} is not in spec.tasks", episode.task);
+        ensure!(episode.subtask.iter().all(|&s| s < spec.subtasks.len()), "episode {e}: subtask index out of range");
+        let (states, actions) = (&episode.states, &episode.actions);
+        let subtask: Vec<Vec<i32>> = episode
+            .subtask
+            .iter()
+            .map(|&i| {
                 let mut slots = vec![placeholder as i32; SUBTASK_SLOTS];
-                slots[0] = spec.subtask_at(e, i) as i32;
+                slots[0] = i as i32;
                 slots
             })
             .collect();
@@ -174,14 +220,14 @@ pub fn write_synthetic_dataset(root: &Path, spec: &SyntheticSpec) -> Result<()> 
         let timestamps: Vec<f32> = (0..n).map(|i| (i as f64 / fps) as f32).collect();
         let frames: Vec<i64> = (0..n as i64).collect();
         let index: Vec<i64> = (global_index..global_index + n as i64).collect();
-        let task = spec.task_of(e) as i64;
+        let task = episode.task as i64;
         global_index += n as i64;
 
         let chunk = e / spec.chunks_size;
         let file = root.join(format!("data/chunk-{chunk:03}/episode_{e:06}.parquet"));
         let columns = EpisodeColumns {
-            actions: &actions,
-            states: &states,
+            actions,
+            states,
             images: &images,
             subtask: &subtask,
             timestamps: &timestamps,
@@ -192,10 +238,10 @@ pub fn write_synthetic_dataset(root: &Path, spec: &SyntheticSpec) -> Result<()> 
         };
         write_episode_parquet(&file, spec, &columns)?;
 
-        episodes_lines.push(json!({"episode_index": e, "tasks": [spec.tasks[spec.task_of(e)]], "length": n}));
+        episodes_lines.push(json!({"episode_index": e, "tasks": [spec.tasks[episode.task]], "length": n}));
         let mut stats = serde_json::Map::new();
-        stats.insert("action".into(), vector_stats(&actions));
-        stats.insert("observation.state".into(), vector_stats(&states));
+        stats.insert("action".into(), vector_stats(actions));
+        stats.insert("observation.state".into(), vector_stats(states));
         for (camera, s) in spec.cameras.iter().zip(pixel_stats) {
             stats.insert(format!("{CAMERA_PREFIX}{camera}"), s);
         }
@@ -210,7 +256,7 @@ pub fn write_synthetic_dataset(root: &Path, spec: &SyntheticSpec) -> Result<()> 
         stats_lines.push(json!({"episode_index": e, "stats": stats}));
 
         if let Some(c) = &spec.candidates {
-            write_candidates(root, e, &actions, &states, fps, c, &mut rng)?;
+            write_candidates(root, e, actions, states, fps, c, &mut rng)?;
         }
     }
 
@@ -220,7 +266,7 @@ pub fn write_synthetic_dataset(root: &Path, spec: &SyntheticSpec) -> Result<()> 
     let task_lines: Vec<Value> =
         spec.tasks.iter().enumerate().map(|(i, t)| json!({"task_index": i, "task": t})).collect();
 
-    write_json(&root.join(INFO_PATH), &info_json(spec, global_index as usize))?;
+    write_json(&root.join(INFO_PATH), &info_json(spec, episodes.len(), global_index as usize))?;
     write_jsonl(&root.join(EPISODES_PATH), &episodes_lines)?;
     write_jsonl(&root.join(TASKS_PATH), &task_lines)?;
     write_jsonl(&root.join(EPISODES_STATS_PATH), &stats_lines)?;
@@ -239,8 +285,7 @@ pub fn eef_names() -> Vec<String> {
     names
 }
 
-fn info_json(spec: &SyntheticSpec, total_frames: usize) -> Value {
-    let episodes = spec.episode_lengths.len();
+fn info_json(spec: &SyntheticSpec, episodes: usize, total_frames: usize) -> Value {
     let vector = |shape: usize, names: Value| json!({"dtype": "float32", "shape": [shape], "names": names});
     let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
     let mut features = serde_json::Map::new();

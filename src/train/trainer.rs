@@ -231,7 +231,29 @@ impl Trainer {
         &self.preprocessor
     }
 
-    /// The critic input for `sample` with `actions` ([n, horizon, 14] deltas, `valid` steps) as candidates.
+    pub fn dataset(&self) -> &LeRobotDataset {
+        &self.dataset
+    }
+
+    /// The critic input for frame `frame` of episode `episode` (an index into the dataset's episodes) with
+    /// `actions` ([n, horizon, 14] chunk-wise deltas, `valid` leading steps) as candidates, preprocessed as the
+    /// server preprocesses a robot's request.
+    pub fn critic_input(
+        &self,
+        episode: usize,
+        frame: usize,
+        actions: &[f32],
+        n: usize,
+        valid: usize,
+    ) -> anyhow::Result<CriticInput> {
+        self.input(Sample { episode, frame }, actions, n, valid)
+    }
+
+    /// TD targets for (episode, frame) samples, under the target network.
+    pub fn td_targets(&self, samples: &[(usize, usize)]) -> anyhow::Result<Vec<f64>> {
+        self.targets(&samples.iter().map(|&(episode, frame)| Sample { episode, frame }).collect::<Vec<_>>())
+    }
+
     fn input(&self, sample: Sample, actions: &[f32], n: usize, valid: usize) -> anyhow::Result<CriticInput> {
         let ep = &self.dataset.episodes[sample.episode];
         let images = self.dataset.frame_images(sample.episode, sample.frame)?;

@@ -1,0 +1,199 @@
+//! The training worker on tiny LeRobot datasets written by the tests: TD targets checked by hand, losses
+//! that go down, resume.
+
+mod common;
+
+use std::path::Path;
+
+use seeq::config::{load_layered, Layered};
+use seeq::train::config::{TrainArgs, TrainConfig, Trainable};
+use seeq::train::objective::Objective;
+use seeq::train::synthetic::{write_synthetic_dataset, SyntheticSpec};
+use seeq::train::trainer::Trainer;
+
+/// A run on the parity fixture checkpoint (56x56 cameras, horizon 8, embodiment aloha_eef).
+fn config(dataset: &Path, out: &Path) -> TrainConfig {
+    TrainConfig {
+        dataset: dataset.to_path_buf(),
+        init: common::fixture_checkpoint().display().to_string(),
+        out: out.to_path_buf(),
+        embodiment: "aloha_eef".into(),
+        batch_size: 4,
+        log_every: 0,
+        ..TrainConfig::default()
+    }
+}
+
+fn dataset(dir: &Path, fps: u32) -> std::path::PathBuf {
+    let root = dir.join(format!("ds-{fps}"));
+    let spec = SyntheticSpec::new(fps, vec![3 * fps as usize, 2 * fps as usize]).with_candidates(4, 8, 1.0);
+    write_synthetic_dataset(&root, &spec).unwrap();
+    root
+}
+
+#[test]
+fn td_targets_are_the_discounted_boundary_reward_or_the_best_candidate_under_the_target_network() {
+    let dir = tempfile::tempdir().unwrap();
+    for fps in [30u32, 50] {
+        let root = dataset(dir.path(), fps);
+        let trainer = Trainer::new(config(&root, &dir.path().join(format!("run-{fps}")))).unwrap();
+        let ds = trainer.dataset();
+        let ep = &ds.episodes[0];
+        let window = fps as usize; // round(fps * 1 s)
+        let end_of = |t: usize| (t + 1..ep.len()).find(|&f| ep.subtask[f] != ep.subtask[t]).unwrap_or(ep.len());
+        // A frame whose subtask ends within the window: terminal, y = 0.999^(150 * seconds to the boundary).
+        let terminal = (0..ep.len()).find(|&t| end_of(t) <= t + window && end_of(t) > t + 3).unwrap();
+        let seconds = (end_of(terminal) - terminal) as f64 / fps as f64;
+        // A frame whose subtask goes on past the window: y = 0.999^150 * max_k Q_target(s_{t+H}, a_k).
+        let bootstrapped = (0..ep.len()).find(|&t| end_of(t) > t + window).unwrap();
+        let y = trainer.td_targets(&[(0, terminal), (0, bootstrapped)]).unwrap();
+        assert!(
+            (y[0] - 0.999f64.powf(150.0 * seconds)).abs() < 1e-9,
+            "fps {fps}: {} vs {}",
+            y[0],
+            0.999f64.powf(150.0 * seconds)
+        );
+
+        let next = bootstrapped + window;
+        let cached = ds.candidates(0).unwrap().unwrap();
+        let valid = window.min(8).min(ep.len() - next);
+        let input = trainer.critic_input(0, next, cached.frame(next), cached.num_candidates, valid).unwrap();
+        let q = trainer.target().run(&[input]).unwrap().remove(0).q_values.unwrap();
+        assert_eq!(q.len(), 4);
+        let best = q.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+        assert!(q.iter().any(|&v| (v as f64) < best), "candidates should score differently: {q:?}");
+        let expect = 0.999f64.powi(150) * best;
+        assert!((y[1] - expect).abs() < 1e-5, "fps {fps}: {} vs {expect}", y[1]);
+    }
+}
+
+#[test]
+fn a_short_run_lowers_both_the_td_and_the_next_token_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 30);
+    let cfg = TrainConfig {
+        steps: 30,
+        lr: 2e-3,
+        lr_end: 2e-3,
+        ntp_weight: 1.0,
+        seed: 7,
+        ..config(&root, &dir.path().join("run"))
+    };
+    let history = Trainer::new(cfg).unwrap().run().unwrap();
+    assert_eq!(history.len(), 30);
+    let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+    let td: Vec<f64> = history.iter().map(|s| s.td_loss).collect();
+    let ntp: Vec<f64> = history.iter().map(|s| s.ntp_loss).collect();
+    println!("td {td:?}\nntp {ntp:?}");
+    assert!(mean(&td[25..]) < 0.5 * mean(&td[..5]), "TD loss did not drop: {td:?}");
+    assert!(mean(&ntp[25..]) < 0.7 * mean(&ntp[..5]), "NTP loss did not drop: {ntp:?}");
+    assert!(history.iter().all(|s| s.grad_norm.is_finite() && s.lr == 2e-3));
+    assert!(dir.path().join("run/checkpoints/run-step-000030/model.safetensors").is_file());
+}
+
+#[test]
+fn a_restarted_run_resumes_from_its_last_save() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 30);
+    let out = dir.path().join("run");
+    let cfg = TrainConfig { steps: 2, push_every: 2, trainable: Trainable::Heads, ..config(&root, &out) };
+    Trainer::new(cfg.clone()).unwrap().run().unwrap();
+    let mut resumed = Trainer::new(TrainConfig { steps: 3, ..cfg.clone() }).unwrap();
+    assert_eq!(resumed.step_index(), 2);
+    resumed.run().unwrap();
+    assert_eq!(resumed.step_index(), 3);
+    assert!(out.join("checkpoints/run-step-000003/config.json").is_file());
+    // A different objective must not silently reuse the state.
+    let other = TrainConfig { objective: Objective::SubtaskSarsa, ..cfg };
+    assert!(Trainer::new(other).is_err());
+}
+
+#[test]
+fn every_objective_trains_a_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 50);
+    for objective in [
+        Objective::SubtaskSarsa,
+        Objective::TaskMc,
+        Objective::TaskTdBon,
+        Objective::NtpNoConditioning,
+        Objective::Neither,
+    ] {
+        let out = dir.path().join(format!("{objective:?}"));
+        let cfg = TrainConfig { steps: 1, objective, trainable: Trainable::Heads, ..config(&root, &out) };
+        let stats = Trainer::new(cfg).unwrap().run().unwrap();
+        assert!(stats[0].td_loss.is_finite(), "{objective:?}");
+        let spec = objective.spec();
+        assert_eq!(stats[0].ntp_loss > 0.0, spec.ntp_weight > 0.0, "{objective:?}");
+        let config = out.join("checkpoints/").join(format!("{objective:?}-step-000001")).join("config.json");
+        let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(config).unwrap()).unwrap();
+        assert_eq!(
+            saved["seeq"]["subtask_conditioning"],
+            serde_json::json!(spec.subtask_conditioning),
+            "{objective:?}"
+        );
+        assert_eq!(saved["seeq"]["network"], serde_json::json!("target"));
+    }
+}
+
+#[test]
+fn the_train_config_layers_flags_over_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("train.toml");
+    std::fs::write(&file, "steps = 5\nobjective = \"task-mc\"\nbatch_size = 3\n").unwrap();
+    let args = TrainArgs { steps: Some(9), ..Default::default() };
+    let cfg = load_layered(args, Some(&file)).unwrap();
+    assert_eq!((cfg.steps, cfg.objective, cfg.batch_size), (9, Objective::TaskMc, 3));
+    assert_eq!(TrainArgs::default().resolve(), TrainConfig::default());
+}
+
+/// A one-subtask problem with a closed-form optimal Q. Every episode starts from the same still pose and the
+/// same images; its chunk pushes the left arm by `dx` per step, and a larger push finishes sooner: episodes
+/// last 24, 16 or 8 frames at 30 fps, all inside one 1 s window, so every transition is terminal and
+/// Q*(s_0, a_dx) = 0.999^(150 * length / 30). The trained critic must rank the three chunks by it.
+#[test]
+fn the_trained_critic_ranks_candidates_by_the_closed_form_optimal_q() {
+    use seeq::train::synthetic::{write_episodes, EpisodeData};
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let pushes = [(0.0f32, 24usize), (0.35, 16), (0.7, 8)];
+    let pose: Vec<f32> = vec![0.3, 0.2, 0.2, 0.0, 0.0, 0.0, 0.5, 0.3, -0.2, 0.2, 0.0, 0.0, 0.0, 0.5];
+    let episodes: Vec<EpisodeData> = (0..6)
+        .map(|i| {
+            let (dx, len) = pushes[i % 3];
+            let mut action = pose.clone();
+            action[0] += dx;
+            EpisodeData { task: 0, states: vec![pose.clone(); len], actions: vec![action; len], subtask: vec![0; len] }
+        })
+        .collect();
+    let mut spec = SyntheticSpec::new(30, vec![]).with_candidates(2, 8, 1.0);
+    spec.tasks = vec!["push the block".into()];
+    spec.subtasks = vec!["push".into()];
+    write_episodes(&root, &spec, &episodes).unwrap();
+
+    let cfg = TrainConfig {
+        steps: 120,
+        batch_size: 8,
+        lr: 1e-3,
+        lr_end: 1e-3,
+        seed: 3,
+        ..config(&root, &dir.path().join("run"))
+    };
+    let mut trainer = Trainer::new(cfg).unwrap();
+    trainer.run().unwrap();
+
+    // The three chunks at frame 0 (where every episode looks the same), scored together.
+    let mut actions = Vec::new();
+    for e in 0..3 {
+        let chunk = seeq::train::chunks::chunk_at(&trainer.dataset().episodes[e], 0, 8, 1.0).unwrap();
+        actions.extend(chunk.actions);
+    }
+    let input = trainer.critic_input(0, 0, &actions, 3, 8).unwrap();
+    let q = trainer.online().run(&[input]).unwrap().remove(0).q_values.unwrap();
+    let optimal: Vec<f64> = pushes.iter().map(|(_, len)| 0.999f64.powf(150.0 * *len as f64 / 30.0)).collect();
+    println!("learned {q:?}, optimal {optimal:?}");
+    assert!(q[0] < q[1] && q[1] < q[2], "ranking {q:?} should follow the optimal Q {optimal:?}");
+    for (learned, best) in q.iter().zip(&optimal) {
+        assert!((*learned as f64 - best).abs() < 0.05, "learned {q:?} vs optimal {optimal:?}");
+    }
+}
