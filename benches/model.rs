@@ -47,7 +47,11 @@ fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> Critic
 }
 
 fn main() {
+    // `cargo bench` passes --bench; `cargo test --all-targets` runs this binary without it: then it is a
+    // one-shot smoke run of the demo model, so the benchmark code is exercised without costing CI time.
+    let smoke = !std::env::args().any(|a| a == "--bench");
     let presets: Vec<Preset> = match std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect::<Vec<_>>() {
+        _ if smoke => vec![Preset::Demo],
         names if names.is_empty() => vec![Preset::Demo, Preset::Medium],
         names => {
             names.iter().map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|medium|seeq3b")).collect()
@@ -62,8 +66,12 @@ fn main() {
         let cfg = write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();
         let loaded = LoadedCritic::load(dir.path().to_str().unwrap(), &Device::Cpu, Precision::F32).unwrap();
         let params = seeq::model::manifest::parameter_count(&cfg) as f64 / 1e6;
-        let reps = if preset == Preset::Demo { 9 } else { 3 };
-        for robots in [1usize, 8] {
+        let reps = match (smoke, preset) {
+            (true, _) => 1,
+            (false, Preset::Demo) => 9,
+            (false, _) => 3,
+        };
+        for robots in if smoke { vec![1usize] } else { vec![1, 8] } {
             let given: Vec<_> = (0..robots).map(|r| input(&loaded, r, true, 8)).collect();
             let decode: Vec<_> = (0..robots).map(|r| input(&loaded, r, false, 8)).collect();
             let t_given = time(reps, || drop(loaded.critic.run(&given).unwrap()));

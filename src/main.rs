@@ -33,6 +33,12 @@ fn main() -> anyhow::Result<()> {
             let config = seeq::config::load_layered(args, config.as_deref())?;
             seeq::train::trainer::Trainer::new(config)?.run()?;
         }
+        Command::DemoDataset { out, fps, episodes, candidates } => {
+            let lengths = (0..episodes).map(|e| (3 + e % 2) * fps as usize).collect();
+            let spec = seeq::train::synthetic::SyntheticSpec::new(fps, lengths).with_candidates(candidates, 60, 1.0);
+            seeq::train::synthetic::write_synthetic_dataset(&out, &spec)?;
+            tracing::info!(dir = %out.display(), episodes, fps, "wrote a synthetic LeRobot v2.1 dataset");
+        }
         Command::Score { model, request } => {
             let loaded = model.load()?;
             let out = seeq::cli::score::run(&loaded, &request)?;

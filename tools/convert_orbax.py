@@ -707,6 +707,7 @@ def make_config(d: dict, args) -> dict:
             "chunk_seconds": args.chunk_seconds,
             "norm_clip": args.norm_clip,
             "network": args.network,
+            "subtask_conditioning": True,
             "demo": False,
         },
     }
@@ -852,7 +853,7 @@ def parse_args(argv):
     ap.add_argument("--action-horizon", type=int, default=50, help="H; not in the weights (50 pretraining, 60 downstream)")
     ap.add_argument("--camera-names", type=lambda s: [c for c in s.split(",") if c], default=list(CAMERAS))
     ap.add_argument("--max-subtask-tokens", type=int, default=16)
-    ap.add_argument("--max-task-tokens", type=int, default=48)
+    ap.add_argument("--max-task-tokens", type=int, default=128)
     ap.add_argument("--chunk-seconds", type=float, default=1.0)
     ap.add_argument("--norm-clip", type=float, default=1.25)
     ap.add_argument("--norm-key", default="auto", help="which openpi norm_stats entry holds the action statistics (default: actions)")

@@ -50,6 +50,20 @@ pub enum Command {
         #[command(flatten)]
         args: crate::train::config::TrainArgs,
     },
+    /// Write a small synthetic LeRobot v2.1 dataset (with subtask annotations and cached candidates for the
+    /// demo model's 60-step chunks), to try `seeq train` on.
+    DemoDataset {
+        #[arg(long)]
+        out: PathBuf,
+        /// Frames per second (RoboCOIN uses 30 and 50).
+        #[arg(long, default_value_t = 30)]
+        fps: u32,
+        #[arg(long, default_value_t = 4)]
+        episodes: usize,
+        /// Cached candidates per frame.
+        #[arg(long, default_value_t = 8)]
+        candidates: usize,
+    },
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {
         #[command(flatten)]

@@ -478,7 +478,7 @@ def test_config_matches_fixture(tiny, converted_target):
         assert cfg["vision_config"][k] == ref["vision_config"][k], k
     for k in ("model_type", "projection_dim", "hidden_size", "tie_word_embeddings", "architectures"):
         assert cfg[k] == ref[k], k
-    assert cfg["seeq"] == {**ref["seeq"], "max_task_tokens": 48}
+    assert cfg["seeq"] == {**ref["seeq"], "max_task_tokens": 128, "subtask_conditioning": True}
     # transformers can read the same directory's config
     from transformers import PaliGemmaConfig
 
