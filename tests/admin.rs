@@ -687,31 +687,26 @@ async fn a_server_that_never_answers_is_bounded_by_the_attempt_timeout() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn push_checkpoint_speaks_tls_and_waits_for_a_server_that_is_still_starting() {
     let dir = tempfile::tempdir().unwrap();
-    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
-    let (cert_path, key_path) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
-    std::fs::write(&cert_path, cert.cert.pem()).unwrap();
-    std::fs::write(&key_path, cert.signing_key.serialize_pem()).unwrap();
+    let (cert_path, key_path, cert_pem) = common::server::self_signed_cert(dir.path());
     let token_file = dir.path().join("admin-token");
     std::fs::write(&token_file, ADMIN).unwrap();
-    let (grpc_port, metrics_port) = (free_port(), free_port());
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_seeq"))
-        .args(["serve", "--checkpoint", fixture_checkpoint().to_str().unwrap()])
-        .args([
-            "--grpc-addr",
-            &format!("127.0.0.1:{grpc_port}"),
-            "--metrics-addr",
-            &format!("127.0.0.1:{metrics_port}"),
-        ])
-        .args(["--tls-cert", cert_path.to_str().unwrap(), "--tls-key", key_path.to_str().unwrap()])
-        .args(["--admin-token-file", token_file.to_str().unwrap()])
-        .args(["--checkpoint-store", dir.path().join("store").to_str().unwrap()])
-        .env("RUST_LOG", "warn")
-        .env_remove("SEEQ_ROBOT_TOKENS")
-        .spawn()
-        .unwrap();
+    let store = dir.path().join("store");
+    let (mut child, grpc_port) = common::server::spawn_serve(
+        &fixture_checkpoint(),
+        &[
+            "--tls-cert",
+            cert_path.to_str().unwrap(),
+            "--tls-key",
+            key_path.to_str().unwrap(),
+            "--admin-token-file",
+            token_file.to_str().unwrap(),
+            "--checkpoint-store",
+            store.to_str().unwrap(),
+        ],
+    );
     let v2 = shifted(0.5);
     let options = PushOptions {
-        tls_ca_pem: Some(cert.cert.pem().into_bytes()),
+        tls_ca_pem: Some(cert_pem.into_bytes()),
         tls_domain: Some("localhost".into()),
         ..Default::default()
     };

@@ -269,25 +269,13 @@ async fn bearer_tokens_guard_the_critic_but_not_health() {
 async fn tls_serves_a_client_that_trusts_the_certificate() {
     let fx = Fixture::load();
     let dir = tempfile::tempdir().unwrap();
-    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
-    let (cert_path, key_path) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
-    std::fs::write(&cert_path, cert.cert.pem()).unwrap();
-    std::fs::write(&key_path, cert.signing_key.serialize_pem()).unwrap();
-    let (grpc_port, metrics_port) = (common::server::free_port(), common::server::free_port());
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_seeq"))
-        .args(["serve", "--checkpoint", fixture_checkpoint().to_str().unwrap()])
-        .args([
-            "--grpc-addr",
-            &format!("127.0.0.1:{grpc_port}"),
-            "--metrics-addr",
-            &format!("127.0.0.1:{metrics_port}"),
-        ])
-        .args(["--tls-cert", cert_path.to_str().unwrap(), "--tls-key", key_path.to_str().unwrap()])
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .unwrap();
+    let (cert_path, key_path, cert_pem) = common::server::self_signed_cert(dir.path());
+    let (mut child, grpc_port) = common::server::spawn_serve(
+        &fixture_checkpoint(),
+        &["--tls-cert", cert_path.to_str().unwrap(), "--tls-key", key_path.to_str().unwrap()],
+    );
     let tls = tonic::transport::ClientTlsConfig::new()
-        .ca_certificate(tonic::transport::Certificate::from_pem(cert.cert.pem()))
+        .ca_certificate(tonic::transport::Certificate::from_pem(&cert_pem))
         .domain_name("localhost");
     let mut reply = None;
     for _ in 0..200 {

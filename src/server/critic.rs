@@ -89,35 +89,34 @@ impl CriticApi {
         Ok(())
     }
 
-    /// Preprocesses off the async runtime (image decoding is CPU work), then queues the job.
-    async fn run<R: Send + 'static>(
+    /// Checks the request's size, preprocesses it off the async runtime (image decoding is CPU work) for the
+    /// current model, queues the job with the call's deadline and waits for its result.
+    async fn run<R: Message + Send + 'static>(
         &self,
-        model: Arc<ServedModel>,
-        deadline: Option<Instant>,
-        request: R,
+        request: Request<R>,
         prepare: impl FnOnce(&ServedModel, &R) -> Result<CriticInput, Failure> + Send + 'static,
-    ) -> Result<(crate::model::CriticOutput, R), Failure> {
+    ) -> Result<(crate::model::CriticOutput, R, Arc<ServedModel>), Failure> {
+        let deadline = deadline_of(&request);
+        let request = request.into_inner();
+        self.check_size(&request)?;
+        let model = self.model()?;
         let for_prep = model.clone();
         let (input, request) = tokio::task::spawn_blocking(move || prepare(&for_prep, &request).map(|i| (i, request)))
             .await
             .map_err(|e| Failure::new(tonic::Code::Internal, "internal", format!("preprocessing panicked: {e}")))??;
-        let submitted = self.engine.submit(model, input, deadline);
+        let submitted = self.engine.submit(model.clone(), input, deadline);
         let out = match deadline {
             Some(d) => {
                 tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded)??
             }
             None => submitted.await?,
         };
-        Ok((out, request))
+        Ok((out, request, model))
     }
 
     async fn decode(&self, request: Request<pb::DecodeSubtaskRequest>) -> Result<pb::DecodeSubtaskResponse, Failure> {
-        let deadline = deadline_of(&request);
-        let request = request.into_inner();
-        self.check_size(&request)?;
-        let model = self.model()?;
-        let (out, _) = self
-            .run(model.clone(), deadline, request, |m, r| {
+        let (out, _, model) = self
+            .run(request, |m, r| {
                 let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
                 Ok(m.critic.preprocessor.prepare(&observation_of(obs)?, None, None)?)
             })
@@ -132,12 +131,8 @@ impl CriticApi {
         &self,
         request: Request<pb::ScoreCandidatesRequest>,
     ) -> Result<pb::ScoreCandidatesResponse, Failure> {
-        let deadline = deadline_of(&request);
-        let request = request.into_inner();
-        self.check_size(&request)?;
-        let model = self.model()?;
-        let (out, request) = self
-            .run(model.clone(), deadline, request, |m, r| {
+        let (out, request, model) = self
+            .run(request, |m, r| {
                 let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
                 let c = r.candidates.as_ref().ok_or_else(|| Failure::invalid("candidates: required"))?;
                 let raw = RawCandidates {

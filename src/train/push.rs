@@ -224,23 +224,6 @@ pub async fn push_checkpoint(
     push_checkpoint_with(target, admin_token, dir, version, policy, &PushOptions::default()).await
 }
 
-/// [`push_checkpoint`] from synchronous code (a training loop without a runtime): runs it on a runtime of its
-/// own. Called from inside a tokio runtime it returns an error instead (use the async function there).
-pub fn push_checkpoint_blocking(
-    target: &str,
-    admin_token: &str,
-    dir: &Path,
-    version: &str,
-    policy: &RetryPolicy,
-    options: &PushOptions,
-) -> anyhow::Result<PushReceipt> {
-    if tokio::runtime::Handle::try_current().is_ok() {
-        anyhow::bail!("push_checkpoint_blocking was called inside a tokio runtime; await push_checkpoint instead");
-    }
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    runtime.block_on(push_checkpoint_with(target, admin_token, dir, version, policy, options))
-}
-
 /// One failed attempt: what happened, and whether to try again.
 struct Failed {
     code: Option<Code>,

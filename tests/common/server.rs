@@ -15,6 +15,34 @@ pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// A self-signed certificate for "localhost" written into `dir`: (cert path, key path, cert PEM).
+pub fn self_signed_cert(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, String) {
+    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let (cert_path, key_path) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert_path, cert.cert.pem()).unwrap();
+    std::fs::write(&key_path, cert.signing_key.serialize_pem()).unwrap();
+    (cert_path, key_path, cert.cert.pem())
+}
+
+/// `seeq serve` on free loopback ports with `extra` flags, not waited for: (process, gRPC port).
+pub fn spawn_serve(checkpoint: &Path, extra: &[&str]) -> (Child, u16) {
+    let (grpc_port, metrics_port) = (free_port(), free_port());
+    let child = Command::new(env!("CARGO_BIN_EXE_seeq"))
+        .args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{grpc_port}"),
+            "--metrics-addr",
+            &format!("127.0.0.1:{metrics_port}"),
+        ])
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .env_remove("SEEQ_ROBOT_TOKENS")
+        .spawn()
+        .expect("seeq serve starts");
+    (child, grpc_port)
+}
+
 pub struct TestServer {
     pub child: Child,
     pub grpc_port: u16,
