@@ -18,7 +18,7 @@ pub struct LoadedCritic {
     pub files: CheckpointFiles,
 }
 
-/// Weight precision. f32 everywhere; bf16/f16 where the device supports them (CUDA).
+/// Weight precision: f32 and f16 everywhere, bf16 on CUDA (candle has no CPU bf16 matmul).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -100,6 +100,12 @@ impl LoadedCritic {
     }
 
     pub fn from_files(files: CheckpointFiles, device: &Device, precision: Precision) -> Result<Self> {
+        if device.is_cpu() && precision == Precision::Bf16 {
+            return Err(Error::checkpoint(
+                &files.config,
+                "bf16 is not supported on the CPU (candle has no CPU bf16 matmul); use f32 or f16 there, or bf16 with --device cuda",
+            ));
+        }
         let config = files.read_config()?;
         let preprocessor = Preprocessor::load(&files, &config)?;
         let vb = files.var_builder(precision.into(), device)?;

@@ -73,7 +73,7 @@ layered_config! { ServeArgs => ServeConfig {
     checkpoint: String = String::new(), "SEEQ_CHECKPOINT";
     /// cpu, cuda or cuda:N.
     device: DeviceSpec = DeviceSpec::Cpu, "SEEQ_DEVICE";
-    /// Weight precision: f32, bf16 or f16 (the last two on CUDA).
+    /// Weight precision: f32, f16 or bf16 (bf16 needs CUDA).
     dtype: Precision = Precision::F32, "SEEQ_DTYPE";
     /// Most requests in one forward pass (1 disables batching).
     max_batch_size: usize = EngineConfig::default().max_batch_size, "SEEQ_MAX_BATCH_SIZE";

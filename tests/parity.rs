@@ -101,3 +101,24 @@ fn resize_matches_torch_bilinear() {
     }
     assert_eq!(checked, 2);
 }
+
+#[test]
+fn f16_weights_score_close_to_f32() {
+    use seeq::checkpoint::{LoadedCritic, Precision};
+    let fx = Fixture::load();
+    let half =
+        LoadedCritic::load(common::fixture_checkpoint().to_str().unwrap(), &Device::Cpu, Precision::F16).unwrap();
+    assert_eq!(half.critic.dtype(), candle_core::DType::F16);
+    for (name, case) in fx.cases.iter().filter(|(_, c)| c.subtask.is_some()) {
+        let input = fx.input(name, case, case.subtask.as_deref());
+        let q = half.critic.run(std::slice::from_ref(&input)).unwrap().remove(0).q_values.unwrap();
+        let q = Tensor::new(q.as_slice(), &Device::Cpu).unwrap();
+        assert_close(&format!("{name} f16 q"), &q, fx.tensor(&format!("{name}.q_values")), 2e-2);
+    }
+    // bf16 has no CPU matmul in candle: refused at load with the way out, not at the first request.
+    let err = LoadedCritic::load(common::fixture_checkpoint().to_str().unwrap(), &Device::Cpu, Precision::Bf16)
+        .err()
+        .expect("bf16 on CPU is refused")
+        .to_string();
+    assert!(err.contains("bf16") && err.contains("f16") && err.contains("cuda"), "{err}");
+}

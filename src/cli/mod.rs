@@ -83,7 +83,7 @@ pub struct ModelArgs {
     /// cpu, cuda or cuda:N.
     #[arg(long, env = "SEEQ_DEVICE", default_value = "cpu")]
     pub device: DeviceSpec,
-    /// Weight precision: f32, or bf16/f16 on devices that support them.
+    /// Weight precision: f32, f16, or bf16 (CUDA only).
     #[arg(long, env = "SEEQ_DTYPE", value_enum, default_value = "f32")]
     pub dtype: Precision,
 }
