@@ -268,50 +268,47 @@ impl Critic {
         })
     }
 
-    /// Greedy decoding of every row that has no subtask yet, all rows stepping together. The first token is
-    /// read at the last task token; decoding stops at "\n", at EOS, or after `max_subtask_tokens`, and the
-    /// "\n" is then appended to the cache so the row is ready to score.
+    /// Greedy decoding of every row that has no subtask yet, those rows stepping together (rows that have
+    /// their subtask sit out). The first token is read at the last task token; decoding stops at "\n", at EOS,
+    /// or after `max_subtask_tokens`, and the "\n" is then appended to the cache so the row is ready to score.
     pub fn decode(&self, prefix: &mut Prefix) -> Result<()> {
         enum Row {
             Idle,
             Next(u32),
             Closing,
         }
-        let batch = prefix.subtasks.len();
-        let pending: Vec<usize> = (0..batch).filter(|&r| prefix.subtasks[r].is_none()).collect();
+        let pending: Vec<usize> = (0..prefix.subtasks.len()).filter(|&r| prefix.subtasks[r].is_none()).collect();
         if pending.is_empty() {
             return Ok(());
         }
+        let all_rows = pending.len() == prefix.subtasks.len();
+        let mut cache = if all_rows { prefix.cache.clone() } else { prefix.cache.select_rows(&pending)? };
         let last: Vec<Tensor> =
             pending.iter().map(|&r| prefix.hidden.i((r, prefix.lens[r] - 1))).collect::<Result<_>>()?;
-        let first = self.greedy(&Tensor::stack(&last, 0)?)?;
-        let mut state: Vec<Row> = (0..batch).map(|_| Row::Idle).collect();
-        let mut generated: Vec<Vec<u32>> = vec![Vec::new(); batch];
-        for (&r, tok) in pending.iter().zip(first) {
-            state[r] = Row::Next(tok);
-        }
+        let mut state: Vec<Row> = self.greedy(&Tensor::stack(&last, 0)?)?.into_iter().map(Row::Next).collect();
+        let mut generated: Vec<Vec<u32>> = vec![Vec::new(); pending.len()];
         let max = self.cfg.seeq.max_subtask_tokens;
         loop {
-            let mut feed = vec![None; batch];
+            let mut feed = vec![None; pending.len()];
             let mut wants_logits = Vec::new();
-            for r in 0..batch {
-                match state[r] {
+            for (j, row) in state.iter_mut().enumerate() {
+                match *row {
                     Row::Idle => {}
                     Row::Closing => {
-                        feed[r] = Some(self.tokens.newline);
-                        state[r] = Row::Idle;
+                        feed[j] = Some(self.tokens.newline);
+                        *row = Row::Idle;
                     }
                     Row::Next(tok) if tok == self.tokens.newline || tok == self.tokens.eos => {
-                        feed[r] = Some(self.tokens.newline);
-                        state[r] = Row::Idle;
+                        feed[j] = Some(self.tokens.newline);
+                        *row = Row::Idle;
                     }
                     Row::Next(tok) => {
-                        generated[r].push(tok);
-                        feed[r] = Some(tok);
-                        if generated[r].len() >= max {
-                            state[r] = Row::Closing;
+                        generated[j].push(tok);
+                        feed[j] = Some(tok);
+                        if generated[j].len() >= max {
+                            *row = Row::Closing;
                         } else {
-                            wants_logits.push(r);
+                            wants_logits.push(j);
                         }
                     }
                 }
@@ -323,26 +320,27 @@ impl Critic {
             let embeds = self.gemma.embed_text(&Tensor::new(ids.as_slice(), &self.device)?)?.unsqueeze(1)?;
             let flags: Vec<RowTokens> =
                 feed.iter().map(|f| RowTokens::single(vec![Token { ar: true, valid: f.is_some() }])).collect();
-            let column = prefix.cache.valid().first().map_or(0, Vec::len);
-            for (r, f) in feed.iter().enumerate() {
+            let column = cache.columns();
+            for (j, f) in feed.iter().enumerate() {
                 if f.is_some() {
-                    prefix.subtask_columns[r].push(column);
+                    prefix.subtask_columns[pending[j]].push(column);
                 }
             }
-            let layout = Layout::build(prefix.cache.valid(), &flags).map_err(candle_core::Error::wrap)?;
-            let (hidden, cache) = self.forward_layout(&embeds, &layout, &prefix.cache)?;
-            prefix.cache = cache;
+            let layout = Layout::build(cache.valid(), &flags).map_err(candle_core::Error::wrap)?;
+            let (hidden, grown) = self.forward_layout(&embeds, &layout, &cache)?;
+            cache = grown;
             if !wants_logits.is_empty() {
                 let idx =
-                    Tensor::new(wants_logits.iter().map(|&r| r as u32).collect::<Vec<_>>().as_slice(), &self.device)?;
+                    Tensor::new(wants_logits.iter().map(|&j| j as u32).collect::<Vec<_>>().as_slice(), &self.device)?;
                 let next = self.greedy(&hidden.squeeze(1)?.index_select(&idx, 0)?)?;
-                for (&r, tok) in wants_logits.iter().zip(next) {
-                    state[r] = Row::Next(tok);
+                for (&j, tok) in wants_logits.iter().zip(next) {
+                    state[j] = Row::Next(tok);
                 }
             }
         }
-        for r in pending {
-            prefix.subtasks[r] = Some(std::mem::take(&mut generated[r]));
+        prefix.cache = if all_rows { cache } else { prefix.cache.merge_rows(&pending, &cache)? };
+        for (j, r) in pending.into_iter().enumerate() {
+            prefix.subtasks[r] = Some(std::mem::take(&mut generated[j]));
             prefix.decoded[r] = true;
         }
         Ok(())

@@ -2,7 +2,7 @@
 //! several suffixes can read at once (transformers' `GemmaModel` semantics, bias-free projections,
 //! GeGLU with tanh-GELU, RMSNorm by (1 + w), rotate-half RoPE, tied LM head).
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, IndexOp, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder};
 
 use super::config::TextConfig;
@@ -150,6 +150,53 @@ impl KvCache {
     /// Number of valid columns of a row: the position the row's next token takes.
     pub fn row_len(&self, row: usize) -> usize {
         self.valid[row].iter().filter(|v| **v).count()
+    }
+
+    /// Columns every row has.
+    pub fn columns(&self) -> usize {
+        self.valid.first().map_or(0, Vec::len)
+    }
+
+    /// A cache of only `rows` (so that work on some rows does not run over the others).
+    pub fn select_rows(&self, rows: &[usize]) -> Result<Self> {
+        let device = self.layers.first().map(|l| l.k.device().clone()).unwrap_or(candle_core::Device::Cpu);
+        let idx = Tensor::new(rows.iter().map(|&r| r as u32).collect::<Vec<_>>().as_slice(), &device)?;
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| Ok(LayerKv { k: l.k.index_select(&idx, 0)?, v: l.v.index_select(&idx, 0)? }))
+            .collect::<Result<_>>()?;
+        Ok(Self { layers, valid: rows.iter().map(|&r| self.valid[r].clone()).collect() })
+    }
+
+    /// Puts back `sub`, a [`KvCache::select_rows`] of `rows` that has since grown by some columns; the other
+    /// rows get those columns as invalid padding.
+    pub fn merge_rows(&self, rows: &[usize], sub: &KvCache) -> Result<Self> {
+        let extra = sub.columns() - self.columns();
+        let slot = |r: usize| rows.iter().position(|&x| x == r);
+        let merge = |full: &Tensor, part: &Tensor| -> Result<Tensor> {
+            let padded = full.pad_with_zeros(2, 0, extra)?;
+            let rows = (0..self.batch())
+                .map(|r| match slot(r) {
+                    Some(j) => part.i(j),
+                    None => padded.i(r),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::stack(&rows, 0)
+        };
+        let layers = self
+            .layers
+            .iter()
+            .zip(&sub.layers)
+            .map(|(f, p)| Ok(LayerKv { k: merge(&f.k, &p.k)?, v: merge(&f.v, &p.v)? }))
+            .collect::<Result<_>>()?;
+        let valid = (0..self.batch())
+            .map(|r| match slot(r) {
+                Some(j) => sub.valid[j].clone(),
+                None => self.valid[r].iter().copied().chain(std::iter::repeat_n(false, extra)).collect(),
+            })
+            .collect();
+        Ok(Self { layers, valid })
     }
 }
 
