@@ -306,17 +306,17 @@ async fn tls_serves_a_client_that_trusts_the_certificate() {
 async fn sigterm_drains_in_flight_requests_then_exits_zero() {
     let fx = Fixture::load();
     let mut server =
-        TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "300", "--drain-timeout-s", "20"], &[])
+        TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "1500", "--drain-timeout-s", "20"], &[])
             .await;
     let client = server.client().await;
-    // In flight: waiting in the 300 ms batching window when SIGTERM arrives.
+    // In flight: waiting in the 1.5 s batching window when SIGTERM arrives.
     let handles: Vec<_> = (0..6)
         .map(|i| {
             let (mut c, r) = (client.clone(), score_request(&fx, "b_left_missing_norm", &format!("robot-{i}")));
             tokio::spawn(async move { c.score_candidates(r).await })
         })
         .collect();
-    tokio::time::sleep(Duration::from_millis(100)).await;
+    tokio::time::sleep(Duration::from_millis(400)).await;
     server.terminate();
     for h in handles {
         h.await.unwrap().expect("a request in flight at SIGTERM completes");
@@ -334,14 +334,16 @@ async fn sigterm_drains_in_flight_requests_then_exits_zero() {
 #[tokio::test]
 async fn a_request_whose_client_went_away_is_dropped_before_compute() {
     let fx = Fixture::load();
-    let server = TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "500"], &[]).await;
+    let server = TestServer::start(&fixture_checkpoint(), &["--max-batch-delay-ms", "2000"], &[]).await;
     let mut client = server.client().await;
     let scored_before = server.metric("seeq_candidates_scored_total", &[]);
     let request = score_request(&fx, "a_all_cams_given", "gone");
     let call = tokio::spawn(async move { client.score_candidates(request).await });
-    tokio::time::sleep(Duration::from_millis(150)).await;
+    // Abandoned while it waits in the 2 s batching window (preprocessing is long done by then, even on a
+    // loaded machine).
+    tokio::time::sleep(Duration::from_millis(600)).await;
     call.abort();
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    tokio::time::sleep(Duration::from_millis(2000)).await;
     assert_eq!(server.metric("seeq_candidates_scored_total", &[]), scored_before, "an abandoned request was computed");
     assert_eq!(server.metric("seeq_jobs_dropped_total", &["reason=\"cancelled\""]), 1.0);
     assert_eq!(server.metric("seeq_requests_total", &["outcome=\"cancelled\""]), 1.0);
