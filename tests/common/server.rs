@@ -24,11 +24,10 @@ pub fn self_signed_cert(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, 
     (cert_path, key_path, cert.cert.pem())
 }
 
-/// `seeq serve` on free loopback ports with `extra` flags, not waited for: (process, gRPC port).
-pub fn spawn_serve(checkpoint: &Path, extra: &[&str]) -> (Child, u16) {
-    let (grpc_port, metrics_port) = (free_port(), free_port());
-    let child = Command::new(env!("CARGO_BIN_EXE_seeq"))
-        .args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
+/// The `seeq serve` command on loopback ports with `checkpoint` and `extra` flags.
+fn serve_command(checkpoint: &Path, grpc_port: u16, metrics_port: u16, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_seeq"));
+    cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
         .args([
             "--grpc-addr",
             &format!("127.0.0.1:{grpc_port}"),
@@ -38,9 +37,15 @@ pub fn spawn_serve(checkpoint: &Path, extra: &[&str]) -> (Child, u16) {
         .args(extra)
         .env("RUST_LOG", "warn")
         .env_remove("SEEQ_ROBOT_TOKENS")
-        .spawn()
-        .expect("seeq serve starts");
-    (child, grpc_port)
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit());
+    cmd
+}
+
+/// `seeq serve` on free loopback ports with `extra` flags, not waited for: (process, gRPC port).
+pub fn spawn_serve(checkpoint: &Path, extra: &[&str]) -> (Child, u16) {
+    let grpc_port = free_port();
+    (serve_command(checkpoint, grpc_port, free_port(), extra).spawn().expect("seeq serve starts"), grpc_port)
 }
 
 pub struct TestServer {
@@ -55,19 +60,7 @@ impl TestServer {
     pub async fn start(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)]) -> Self {
         for _ in 0..5 {
             let (grpc_port, metrics_port) = (free_port(), free_port());
-            let mut cmd = Command::new(env!("CARGO_BIN_EXE_seeq"));
-            cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
-                .args([
-                    "--grpc-addr",
-                    &format!("127.0.0.1:{grpc_port}"),
-                    "--metrics-addr",
-                    &format!("127.0.0.1:{metrics_port}"),
-                ])
-                .args(extra)
-                .env("RUST_LOG", "warn")
-                .env_remove("SEEQ_ROBOT_TOKENS")
-                .stdout(Stdio::null())
-                .stderr(Stdio::inherit());
+            let mut cmd = serve_command(checkpoint, grpc_port, metrics_port, extra);
             for (k, v) in envs {
                 cmd.env(k, v);
             }
