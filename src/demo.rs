@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::model::checkpoint::{CONFIG_FILE, NORM_STATS_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
 use crate::model::config::{CheckpointConfig, SeeqConfig, TextConfig, VisionConfig};
 use crate::model::manifest::{expected_tensors, Init, TensorSpec};
-use crate::preprocess::actions::{EmbodimentStats, NormStats, Quantiles};
+use crate::preprocess::actions::{EmbodimentStats, NormStats, QuantileTable, Quantiles};
 
 /// The seed every demo checkpoint is made from.
 pub const DEMO_SEED: u64 = 0x5EE9;
@@ -136,7 +136,13 @@ fn demo_norm_stats(action_dim: usize) -> NormStats {
     };
     let q01 = (0..action_dim).map(|d| if d % 7 == 6 { 0.0 } else { -span(d) }).collect();
     let q99 = (0..action_dim).map(span).collect();
-    NormStats([(DEMO_EMBODIMENT.to_string(), EmbodimentStats { actions: Quantiles { q01, q99 } })].into())
+    NormStats(
+        [(
+            DEMO_EMBODIMENT.to_string(),
+            EmbodimentStats { actions: Quantiles { q01: QuantileTable::PerDim(q01), q99: QuantileTable::PerDim(q99) } },
+        )]
+        .into(),
+    )
 }
 
 /// Deterministic values for one tensor: the same name and seed always give the same numbers.

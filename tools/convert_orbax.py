@@ -778,23 +778,25 @@ def _check_special_ids(src, token_to_id, newline_ids) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 # norm_stats.json
 # ----------------------------------------------------------------------------------------------------------------
-def _vector(v, what: str, action_dim: int) -> list[float]:
+def _vector(v, what: str, action_dim: int, horizon: int) -> list:
+    """A quantile table: [action_dim] numbers, or per step [steps][action_dim] (openpi's `action_diff`), cut to
+    the action horizon."""
     a = np.asarray(v, dtype=np.float64) if v is not None else None
-    if a is None or a.ndim != 1:
+    if a is None or a.ndim not in (1, 2):
         shape = None if a is None else list(a.shape)
-        hint = ""
-        if a is not None and a.ndim == 2:
-            hint = (" (per-timestep statistics, as openpi's `action_diff`; the seeq-serve norm_stats format holds one "
-                    "[action_dim] vector per embodiment — pick a 1-D entry with --norm-key)")
-        raise ConversionError(f"{what}: expected a list of {action_dim} numbers, got shape {shape}{hint}")
-    if a.shape[0] != action_dim:
-        raise ConversionError(f"{what}: has {a.shape[0]} values, the checkpoint's action_dim is {action_dim}")
+        raise ConversionError(f"{what}: expected [{action_dim}] or [steps, {action_dim}] numbers, got shape {shape}")
+    if a.shape[-1] != action_dim:
+        raise ConversionError(f"{what}: has {a.shape[-1]} values per row, the checkpoint's action_dim is {action_dim}")
+    if a.ndim == 2 and a.shape[0] < horizon:
+        raise ConversionError(f"{what}: per-timestep statistics have {a.shape[0]} steps, the action horizon is {horizon}")
     if not np.all(np.isfinite(a)):
         raise ConversionError(f"{what}: not all values are finite")
-    return [float(x) for x in np.asarray(v, dtype=np.float64)]
+    if a.ndim == 2:
+        return [[float(x) for x in row] for row in a[:horizon]]
+    return [float(x) for x in a]
 
 
-def load_norm_stats(specs: list[str], action_dim: int, norm_key: str) -> dict:
+def load_norm_stats(specs: list[str], action_dim: int, horizon: int, norm_key: str) -> dict:
     out: dict = {}
     for spec in specs:
         emb, sep, path = spec.partition("=")
@@ -827,8 +829,10 @@ def load_norm_stats(specs: list[str], action_dim: int, norm_key: str) -> dict:
         for name, stats in entries.items():
             if not isinstance(stats, dict) or "q01" not in stats or "q99" not in stats:
                 raise ConversionError(f"--norm-stats {spec}: embodiment '{name}' has no actions.q01 / actions.q99")
-            q01 = _vector(stats["q01"], f"--norm-stats {spec}: {name} q01", action_dim)
-            q99 = _vector(stats["q99"], f"--norm-stats {spec}: {name} q99", action_dim)
+            q01 = _vector(stats["q01"], f"--norm-stats {spec}: {name} q01", action_dim, horizon)
+            q99 = _vector(stats["q99"], f"--norm-stats {spec}: {name} q99", action_dim, horizon)
+            if np.shape(q01) != np.shape(q99):
+                raise ConversionError(f"--norm-stats {spec}: {name} q01 and q99 have different shapes")
             if name in out:
                 raise ConversionError(f"--norm-stats: embodiment '{name}' given twice")
             out[name] = {"actions": {"q01": q01, "q99": q99}}
@@ -882,7 +886,7 @@ def convert(args) -> Path:
         plan = build_plan(net, head, where, args.allow_unknown)
         d = plan.dims
         log("dims: " + ", ".join(f"{k}={v}" for k, v in d.items()))
-        norm = load_norm_stats(args.norm_stats, d["action_dim"], args.norm_key)
+        norm = load_norm_stats(args.norm_stats, d["action_dim"], args.action_horizon, args.norm_key)
         out.mkdir(parents=True, exist_ok=True)
         for stale in list(out.glob("model*.safetensors")) + list(out.glob("model.safetensors.index.json")):
             stale.unlink()

@@ -52,7 +52,7 @@ pub struct Preprocessor {
 impl Preprocessor {
     pub fn load(files: &CheckpointFiles, cfg: &CheckpointConfig) -> Result<Self, Error> {
         let prompt = Prompt::load(&files.tokenizer, cfg.seeq.max_task_tokens)?;
-        let norm_stats = NormStats::load(&files.norm_stats, cfg.seeq.action_dim)?;
+        let norm_stats = NormStats::load(&files.norm_stats, cfg.seeq.action_dim, cfg.seeq.action_horizon)?;
         Ok(Self::new(prompt, norm_stats, cfg))
     }
 
@@ -147,7 +147,7 @@ impl Preprocessor {
         }
         let mut values = c.values.to_vec();
         if !c.normalized {
-            actions::normalize(&mut values, self.norm_stats.get(embodiment)?, self.norm_clip);
+            actions::normalize(&mut values, self.norm_stats.get(embodiment)?, c.steps, c.dims, self.norm_clip);
         }
         let actions = Tensor::from_vec(values, (c.count, c.steps, c.dims), &Device::Cpu)
             .map_err(|e| InputError::Malformed { field: "candidates".into(), message: e.to_string() })?;

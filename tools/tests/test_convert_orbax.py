@@ -771,8 +771,23 @@ def test_bad_norm_stats_fail(tiny):
     short.write_text(json.dumps({"norm_stats": {"actions": {"q01": [0.0] * 13, "q99": [1.0] * 13}}}))
     per_step = tiny.root / "per_step_norm.json"
     per_step.write_text(json.dumps({"norm_stats": {"action_diff": {"q01": [[0.0] * 14] * 3, "q99": [[1.0] * 14] * 3}}}))
-    for path, extra, needle in ((short, [], "action_dim is 14"), (per_step, ["--norm-key", "action_diff"], "per-timestep")):
+    for path, extra, needle in ((short, [], "action_dim is 14"), (per_step, ["--norm-key", "action_diff"], "have 3 steps, the action horizon is")):
         args = ["--orbax", tiny.repo, "--tokenizer", FIXTURE / "tokenizer.json", "--norm-stats", f"aloha_eef={path}",
                 "--out", tiny.root / f"out-{path.stem}", *extra]
         r = run_converter(*args, check=False)
         assert r.returncode == 1 and needle in r.stderr, r.stderr
+
+
+def test_per_step_norm_stats_are_carried_over_cut_to_the_horizon(tiny):
+    rows = int(HORIZON) + 2
+    per_step = tiny.root / "per_step_ok.json"
+    q01 = [[-0.1 * (s + 1)] * 14 for s in range(rows)]
+    q99 = [[0.1 * (s + 1)] * 14 for s in range(rows)]
+    per_step.write_text(json.dumps({"norm_stats": {"action_diff": {"q01": q01, "q99": q99}}}))
+    out = tiny.root / "out-per-step"
+    args = ["--orbax", tiny.repo, "--tokenizer", FIXTURE / "tokenizer.json", "--norm-stats", f"aloha_eef={per_step}",
+            "--norm-key", "action_diff", "--action-horizon", HORIZON, "--out", out]
+    run_converter(*args)
+    stats = json.loads((out / "norm_stats.json").read_text())["aloha_eef"]["actions"]
+    assert len(stats["q01"]) == int(HORIZON) and len(stats["q01"][0]) == 14
+    assert stats["q99"][-1][0] == pytest.approx(0.1 * int(HORIZON))
