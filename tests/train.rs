@@ -197,3 +197,25 @@ fn the_trained_critic_ranks_candidates_by_the_closed_form_optimal_q() {
         assert!((*learned as f64 - best).abs() < 0.05, "learned {q:?} vs optimal {optimal:?}");
     }
 }
+
+#[test]
+fn micro_batches_give_the_same_step_as_the_whole_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 30);
+    let run = |micro: usize, name: &str| {
+        let cfg = TrainConfig { steps: 1, lr: 1e-3, micro_batch_size: micro, seed: 11, ..config(&root, &dir.path().join(name)) };
+        let mut trainer = Trainer::new(cfg).unwrap();
+        let stats = trainer.train_step().unwrap();
+        let chunk = seeq::train::chunks::chunk_at(&trainer.dataset().episodes[0], 0, 8, 1.0).unwrap();
+        let input = trainer.critic_input(0, 0, &chunk.actions, 1, chunk.valid_steps).unwrap();
+        (stats, trainer.online().run(&[input]).unwrap().remove(0).q_values.unwrap()[0])
+    };
+    let (whole, q_whole) = run(0, "whole");
+    let (parts, q_parts) = run(1, "parts");
+    assert!((whole.td_loss - parts.td_loss).abs() < 1e-5 * whole.td_loss.max(1.0), "{whole:?} vs {parts:?}");
+    assert!((whole.ntp_loss - parts.ntp_loss).abs() < 1e-4, "{whole:?} vs {parts:?}");
+    assert!((whole.grad_norm - parts.grad_norm).abs() < 1e-3 * whole.grad_norm.max(1.0), "{whole:?} vs {parts:?}");
+    // Adam's first step is ~lr * sign(g) per weight, so float rounding in the summed gradients shows up at
+    // the 1e-5 level in Q after one step at lr 1e-3; a wrong accumulation (e.g. unweighted) is off by far more.
+    assert!((q_whole - q_parts).abs() < 1e-4, "{q_whole} vs {q_parts}");
+}

@@ -34,6 +34,9 @@ layered_config! { TrainArgs => TrainConfig {
     objective: Objective = Objective::SeeqTdBon, "SEEQ_TRAIN_OBJECTIVE";
     /// Transitions per step (the paper finetunes with 128).
     batch_size: usize = 8, "SEEQ_TRAIN_BATCH_SIZE";
+    /// Transitions per forward/backward pass; gradients of the micro-batches add up to the batch's (0 = the
+    /// whole batch at once). Bounds activation memory for large models.
+    micro_batch_size: usize = 0, "SEEQ_TRAIN_MICRO_BATCH_SIZE";
     /// Peak learning rate (finetuning: 5e-6).
     lr: f64 = 5e-6, "SEEQ_TRAIN_LR";
     /// Final learning rate of the cosine schedule (finetuning: 5e-7).

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use rand::{Rng, SeedableRng};
@@ -322,12 +323,10 @@ impl Trainer {
             .collect()
     }
 
-    /// One optimiser step on a random batch.
-    pub fn train_step(&mut self) -> anyhow::Result<StepStats> {
+    /// Loss gradients of one micro-batch, with its losses weighted by `weight` (its share of the batch).
+    fn micro_batch(&self, batch: &[Sample], weight: f64) -> anyhow::Result<(GradStore, f64, f64)> {
         let horizon = self.model_cfg.seeq.action_horizon;
-        let batch: Vec<Sample> =
-            (0..self.cfg.batch_size).map(|_| self.samples[self.rng.random_range(0..self.samples.len())]).collect();
-        let targets = self.targets(&batch)?;
+        let targets = self.targets(batch)?;
         let inputs = batch
             .iter()
             .map(|&s| {
@@ -342,11 +341,45 @@ impl Trainer {
         let td = (q - y)?.sqr()?.mean_all()?;
         let (loss, ntp) = if self.spec.ntp_weight > 0.0 {
             let ntp = self.online.subtask_nll(&prefix)?;
-            ((&td + (&ntp * self.spec.ntp_weight)?)?, Some(ntp))
+            ((&td + (&ntp * self.spec.ntp_weight)?)?, ntp.to_scalar::<f32>()? as f64)
         } else {
-            (td.clone(), None)
+            (td.clone(), 0.0)
         };
-        let grads = loss.backward()?;
+        let grads = (loss * weight)?.backward()?;
+        Ok((grads, td.to_scalar::<f32>()? as f64 * weight, ntp * weight))
+    }
+
+    /// One optimiser step on a random batch, in micro-batches of `micro_batch_size` whose gradients add up
+    /// to the whole batch's.
+    pub fn train_step(&mut self) -> anyhow::Result<StepStats> {
+        let batch: Vec<Sample> =
+            (0..self.cfg.batch_size).map(|_| self.samples[self.rng.random_range(0..self.samples.len())]).collect();
+        let micro = match self.cfg.micro_batch_size {
+            0 => batch.len(),
+            m => m.min(batch.len()),
+        };
+        let (mut grads, mut td_loss, mut ntp_loss): (Option<GradStore>, f64, f64) = (None, 0.0, 0.0);
+        for part in batch.chunks(micro) {
+            let (g, td, ntp) = self.micro_batch(part, part.len() as f64 / batch.len() as f64)?;
+            td_loss += td;
+            ntp_loss += ntp;
+            grads = Some(match grads {
+                None => g,
+                Some(mut acc) => {
+                    for (_, var) in &self.online_vars {
+                        if let Some(new) = g.get(var.as_tensor()) {
+                            let sum = match acc.get(var.as_tensor()) {
+                                Some(old) => (old + new)?,
+                                None => new.clone(),
+                            };
+                            acc.insert(var.as_tensor(), sum);
+                        }
+                    }
+                    acc
+                }
+            });
+        }
+        let grads = grads.expect("a batch has at least one micro-batch");
         let lr = self.schedule.lr(self.step);
         let grad_norm = self.opt.step(&grads, lr, self.cfg.grad_clip)?;
         let pairs: Vec<(Var, Tensor)> = self
@@ -357,13 +390,7 @@ impl Trainer {
             .collect();
         ema_update(&pairs, self.cfg.ema_tau)?;
         self.step += 1;
-        Ok(StepStats {
-            step: self.step,
-            td_loss: td.to_scalar::<f32>()? as f64,
-            ntp_loss: ntp.map(|n| n.to_scalar::<f32>()).transpose()?.unwrap_or(0.0) as f64,
-            lr,
-            grad_norm,
-        })
+        Ok(StepStats { step: self.step, td_loss, ntp_loss, lr, grad_norm })
     }
 
     /// Tensors of the target network by checkpoint name.
