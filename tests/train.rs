@@ -203,7 +203,13 @@ fn micro_batches_give_the_same_step_as_the_whole_batch() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), 30);
     let run = |micro: usize, name: &str| {
-        let cfg = TrainConfig { steps: 1, lr: 1e-3, micro_batch_size: micro, seed: 11, ..config(&root, &dir.path().join(name)) };
+        let cfg = TrainConfig {
+            steps: 1,
+            lr: 1e-3,
+            micro_batch_size: micro,
+            seed: 11,
+            ..config(&root, &dir.path().join(name))
+        };
         let mut trainer = Trainer::new(cfg).unwrap();
         let stats = trainer.train_step().unwrap();
         let chunk = seeq::train::chunks::chunk_at(&trainer.dataset().episodes[0], 0, 8, 1.0).unwrap();
