@@ -131,11 +131,6 @@ impl ServeConfig {
         }
     }
 
-    /// The checkpoint to serve, None for the built-in demo.
-    pub fn checkpoint_spec(&self) -> Option<&str> {
-        Some(self.checkpoint.as_str()).filter(|s| !s.is_empty())
-    }
-
     /// The checkpoint store directory (checkpoint_store, or <temp dir>/seeq-checkpoints when empty).
     pub fn checkpoint_store_dir(&self) -> PathBuf {
         if self.checkpoint_store.as_os_str().is_empty() {

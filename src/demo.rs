@@ -202,6 +202,14 @@ fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     std::fs::write(path, text + "\n").map_err(|e| Error::io(format!("writing {}", path.display()), e))
 }
 
+/// The checkpoint to load: `spec` (a directory or hub id), or the built-in demo when it is absent or empty.
+pub fn checkpoint_or_demo(spec: Option<&str>) -> Result<String> {
+    match spec.filter(|s| !s.is_empty()) {
+        Some(spec) => Ok(spec.to_string()),
+        None => Ok(builtin_demo_dir()?.display().to_string()),
+    }
+}
+
 /// The built-in demo checkpoint, materialised once under the system temp directory so that it loads
 /// through the same path as any other checkpoint.
 pub fn builtin_demo_dir() -> Result<std::path::PathBuf> {

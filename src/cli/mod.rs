@@ -89,16 +89,12 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// The checkpoint to load: the one given, or the built-in demo (materialised on first use).
-    pub fn checkpoint_spec(&self) -> crate::Result<String> {
-        match &self.checkpoint {
-            Some(spec) => Ok(spec.clone()),
-            None => Ok(crate::demo::builtin_demo_dir()?.display().to_string()),
-        }
-    }
-
     pub fn load(&self) -> crate::Result<crate::checkpoint::LoadedCritic> {
         let device = self.device.open()?;
-        crate::checkpoint::LoadedCritic::load(&self.checkpoint_spec()?, &device, self.dtype)
+        crate::checkpoint::LoadedCritic::load(
+            &crate::demo::checkpoint_or_demo(self.checkpoint.as_deref())?,
+            &device,
+            self.dtype,
+        )
     }
 }

@@ -129,11 +129,6 @@ impl Engine {
         metrics::gauge!("seeq_queue_depth").set(self.depth.load(Ordering::Relaxed) as f64);
         answer.await.unwrap_or(Err(EngineError::ShuttingDown))
     }
-
-    /// Requests waiting to be batched.
-    pub fn queue_depth(&self) -> usize {
-        self.depth.load(Ordering::Relaxed)
-    }
 }
 
 /// The model new requests are prepared for. Swapping it never disturbs jobs already queued: they hold

@@ -81,10 +81,6 @@ impl Prefix {
         let idx = Tensor::new(valid.as_slice(), self.hidden.device())?;
         self.hidden.i(row)?.index_select(&idx, 0)
     }
-
-    pub fn subtask(&self, row: usize) -> Option<&[u32]> {
-        self.subtasks[row].as_deref()
-    }
 }
 
 /// SeeQ heads on top of PaliGemma.
@@ -389,9 +385,9 @@ impl Critic {
             flags.push(RowTokens { segments: vec![seg; n] });
         }
         // Without subtask conditioning the value reads the prefix as if the subtask were absent.
-        let mut context = prefix.cache.valid().to_vec();
+        let mut context = std::borrow::Cow::Borrowed(prefix.cache.valid());
         if !self.cfg.seeq.subtask_conditioning {
-            for (valid, columns) in context.iter_mut().zip(&prefix.subtask_columns) {
+            for (valid, columns) in context.to_mut().iter_mut().zip(&prefix.subtask_columns) {
                 for &c in columns {
                     valid[c] = false;
                 }

@@ -147,11 +147,6 @@ impl KvCache {
         self.valid.len()
     }
 
-    /// Number of valid columns of a row: the position the row's next token takes.
-    pub fn row_len(&self, row: usize) -> usize {
-        self.valid[row].iter().filter(|v| **v).count()
-    }
-
     /// Columns every row has.
     pub fn columns(&self) -> usize {
         self.valid.first().map_or(0, Vec::len)

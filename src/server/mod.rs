@@ -35,26 +35,23 @@ pub fn checkpoint_loader(config: &ServeConfig) -> Loader {
     let config = config.clone();
     Box::new(move || {
         let device = config.device.open()?;
-        let spec = match config.checkpoint_spec() {
-            Some(spec) => spec.to_string(),
-            None => crate::demo::builtin_demo_dir()?.display().to_string(),
-        };
-        let critic = LoadedCritic::load(&spec, &device, config.dtype)?;
-        let mut critic = critic;
+        let spec = crate::demo::checkpoint_or_demo(Some(&config.checkpoint))?;
+        let mut critic = LoadedCritic::load(&spec, &device, config.dtype)?;
         critic.preprocessor = critic.preprocessor.with_max_candidates(config.max_candidates);
         let version = model_version(&critic);
         Ok(ServedModel { critic, version })
     })
 }
 
-/// The version a checkpoint is served under: its directory name or hub id.
+/// The version a checkpoint is served under: `demo-<seed>` for the demo, a directory's name, or the hub id.
 pub fn model_version(critic: &LoadedCritic) -> String {
-    let source = &critic.files.source;
-    let name = std::path::Path::new(source).file_name().map(|n| n.to_string_lossy().into_owned());
-    match (critic.config.seeq.demo, name) {
-        (true, _) => format!("demo-{:x}", crate::demo::DEMO_SEED),
-        (false, Some(n)) if !source.contains('/') || std::path::Path::new(source).is_dir() => n,
-        _ => source.clone(),
+    let source = std::path::Path::new(&critic.files.source);
+    if critic.config.seeq.demo {
+        return format!("demo-{:x}", crate::demo::DEMO_SEED);
+    }
+    match source.file_name().filter(|_| source.is_dir()) {
+        Some(name) => name.to_string_lossy().into_owned(),
+        None => critic.files.source.clone(),
     }
 }
 

@@ -85,10 +85,7 @@ impl Trainer {
             }
             s
         };
-        let init = match cfg.init.as_str() {
-            "" => crate::demo::builtin_demo_dir()?.display().to_string(),
-            spec => spec.to_string(),
-        };
+        let init = crate::demo::checkpoint_or_demo(Some(&cfg.init))?;
         let files = CheckpointFiles::resolve(&init)?;
         let mut model_cfg = files.read_config()?;
         model_cfg.seeq.subtask_conditioning = spec.subtask_conditioning;
