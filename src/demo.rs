@@ -234,3 +234,17 @@ pub fn builtin_demo_dir() -> Result<std::path::PathBuf> {
         .map_err(|e| Error::checkpoint(&dir, format!("writing the demo checkpoint: {e:#}")))?;
     Ok(dir)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_is_marked_random_and_untrained() {
+        for &preset in <Preset as clap::ValueEnum>::value_variants() {
+            let cfg = preset.config(257_152);
+            assert!(cfg.seeq.demo, "{preset:?}: random weights must say so (demo = true)");
+            assert!(cfg.seeq.trained.is_none(), "{preset:?}");
+        }
+    }
+}

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use common::server::{free_port, TestServer};
-use common::{fixture_checkpoint, max_abs_diff, score_request, Fixture};
+use common::{fixture_checkpoint, max_abs_diff, score_request, until, Fixture};
 use seeq::proto::v1 as pb;
 use seeq::proto::v1::checkpoint_service_client::CheckpointServiceClient;
 use seeq::proto::v1::push_checkpoint_request::Msg;
@@ -36,6 +36,16 @@ struct Admin {
 
 impl Admin {
     async fn start(extra: &[&str]) -> Self {
+        Self::start_with_env(extra, &[]).await
+    }
+
+    /// [`Admin::start`] with more environment variables (fail points).
+    async fn start_with_env(extra: &[&str], envs: &[(&str, &str)]) -> Self {
+        Self::start_wrapped(extra, envs, &[]).await
+    }
+
+    /// [`Admin::start_with_env`] with the server run through a command prefix (strace).
+    async fn start_wrapped(extra: &[&str], envs: &[(&str, &str)], wrapper: &[&str]) -> Self {
         let dir = tempfile::tempdir().unwrap();
         let token_file = dir.path().join("admin-token");
         std::fs::write(&token_file, format!("# the trainer's token\n{ADMIN}\n")).unwrap();
@@ -43,7 +53,9 @@ impl Admin {
         let mut args =
             vec!["--admin-token-file", token_file.to_str().unwrap(), "--checkpoint-store", store.to_str().unwrap()];
         args.extend_from_slice(extra);
-        let server = TestServer::start(&fixture_checkpoint(), &args, &[("SEEQ_ROBOT_TOKENS", ROBOT)]).await;
+        let mut envs = envs.to_vec();
+        envs.push(("SEEQ_ROBOT_TOKENS", ROBOT));
+        let server = TestServer::start_wrapped(&fixture_checkpoint(), &args, &envs, wrapper).await;
         Self { server, store, fx: Fixture::load(), _dir: dir }
     }
 
@@ -315,6 +327,35 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         std::fs::OpenOptions::new().write(true).open(&weights).unwrap().set_len(len - 100).unwrap();
         packed(dir.path())
     };
+    // Checkpoint contents that must be refused from the config and headers alone, before anything is read
+    // outside the checkpoint or allocated from the numbers they declare.
+    let with_config = |edit: fn(&mut serde_json::Value)| packed(variant(|_| {}, edit).path());
+    // The push client refuses such an index itself, so these archives are written by hand.
+    let shard_at = |shard: &str| {
+        let dir = shifted(0.25);
+        let index = serde_json::json!({"weight_map": {"seeq.q_head.bias": shard}});
+        std::fs::write(dir.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
+        let mut tar = tar::Builder::new(Vec::new());
+        for entry in std::fs::read_dir(dir.path()).unwrap() {
+            let path = entry.unwrap().path();
+            tar.append_path_with_name(&path, path.file_name().unwrap()).unwrap();
+        }
+        tar.into_inner().unwrap()
+    };
+    let absolute_shard = shard_at("/etc/passwd");
+    let parent_shard = shard_at("../model.safetensors");
+    let layers = with_config(|c| c["text_config"]["num_hidden_layers"] = 1_000_000.into());
+    let heads = with_config(|c| c["text_config"]["num_attention_heads"] = (1u64 << 59).into());
+    let negative_clip = with_config(|c| c["seeq"]["norm_clip"] = (-1.0).into());
+    let subtask_tokens = with_config(|c| c["seeq"]["max_subtask_tokens"] = 100_000.into());
+    let huge_header = {
+        let dir = shifted(0.25);
+        // A header that declares 100 MiB: refused from its length prefix, never read or parsed.
+        let mut bytes = (100u64 << 20).to_le_bytes().to_vec();
+        bytes.extend_from_slice(&[b' '; 4096]);
+        std::fs::write(dir.path().join("model.safetensors"), bytes).unwrap();
+        packed(dir.path())
+    };
     let not_tar: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
     let weights_len = {
         let dir = shifted(0.25);
@@ -413,6 +454,48 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         ),
         ("not a tar", messages("bad", &not_tar), Code::FailedPrecondition, "tar archive".into()),
         (
+            "absolute shard path",
+            messages("bad", &absolute_shard),
+            Code::FailedPrecondition,
+            "weight_map names the shard \"/etc/passwd\"; shards must be plain *.safetensors file names".into(),
+        ),
+        (
+            "shard outside the checkpoint",
+            messages("bad", &parent_shard),
+            Code::FailedPrecondition,
+            "weight_map names the shard \"../model.safetensors\"".into(),
+        ),
+        (
+            "a million layers",
+            messages("bad", &layers),
+            Code::FailedPrecondition,
+            "text_config.num_hidden_layers = 1000000 is outside 1..=256".into(),
+        ),
+        (
+            "2^59 heads",
+            messages("bad", &heads),
+            Code::FailedPrecondition,
+            "text_config.num_attention_heads = 576460752303423488 is outside 1..=1024".into(),
+        ),
+        (
+            "negative norm_clip",
+            messages("bad", &negative_clip),
+            Code::FailedPrecondition,
+            "seeq.norm_clip = -1 must be a positive number".into(),
+        ),
+        (
+            "subtask decode budget",
+            messages("bad", &subtask_tokens),
+            Code::FailedPrecondition,
+            "seeq.max_subtask_tokens = 100000 is outside 1..=256".into(),
+        ),
+        (
+            "100 MiB safetensors header",
+            messages("bad", &huge_header),
+            Code::FailedPrecondition,
+            "model.safetensors: its safetensors header declares 104857600 bytes".into(),
+        ),
+        (
             "non-finite weights",
             messages("bad", &nan),
             Code::FailedPrecondition,
@@ -424,6 +507,7 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         let err = push_messages(&mut admin, msgs).await.expect_err(what);
         assert_eq!(err.code(), code, "{what}: {err:?}");
         assert!(err.message().contains(&message), "{what}: {:?} should contain {message:?}", err.message());
+        assert!(!err.message().contains("root:") && !err.message().contains("/tmp"), "{what}: {:?}", err.message());
         let (q, version) = t.scored().await;
         assert_eq!(version, "checkpoint", "{what}");
         assert!(max_abs_diff(&q, &q0) < 1e-6, "{what}: the serving model changed");
@@ -594,6 +678,137 @@ impl Proxy {
             task.abort();
         }
     }
+}
+
+/// The whole upload has one time budget: a client that trickles bytes (each message well within any
+/// per-message timeout) is cut at upload_timeout_s, its staging directory removed, and the slot freed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trickling_upload_is_cut_at_the_total_upload_deadline() {
+    let t = Admin::start(&["--upload-timeout-s", "2"]).await;
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
+    let all = messages("slow", &good);
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut admin = t.admin().await;
+    let started = Instant::now();
+    let call = tokio::spawn({
+        let mut admin = admin.clone();
+        async move { admin.push_checkpoint(auth(tokio_stream::wrappers::ReceiverStream::new(rx), Some(ADMIN))).await }
+    });
+    tx.send(all[0].clone()).await.unwrap();
+    let trickle = tokio::spawn(async move {
+        for byte in all[1].msg.iter().flat_map(|m| match m {
+            Msg::Chunk(c) => c.clone(),
+            Msg::Header(_) => Vec::new(),
+        }) {
+            if tx.send(chunk(&[byte])).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    });
+    let err = call.await.unwrap().unwrap_err();
+    trickle.abort();
+    let took = started.elapsed();
+    assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
+    assert!(err.message().contains("upload_timeout_s (2 s)"), "{err:?}");
+    assert!(took < Duration::from_secs(10), "cut after {took:?}");
+    until("the staging directory is removed", Duration::from_secs(10), || t.staging_entries() == 0).await;
+    let reply = push_messages(&mut admin, messages("next", &good)).await.expect("the slot is free again");
+    assert!(reply.activated);
+}
+
+/// Verification has a time budget: past verify_timeout_s the push answers DEADLINE_EXCEEDED, and the
+/// verification thread, when it finally ends, stores nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_verification_is_given_up_at_its_budget_and_stores_nothing() {
+    let t = Admin::start_with_env(&["--verify-timeout-s", "1"], &[("FAILPOINTS", "verify-stall=sleep(3000)")]).await;
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
+    let mut admin = t.admin().await;
+    let started = Instant::now();
+    let err = push_messages(&mut admin, messages("slow", &good)).await.unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
+    assert!(err.message().contains("verify_timeout_s (1 s)"), "{err:?}");
+    assert!(started.elapsed() < Duration::from_millis(2900), "answered after {:?}", started.elapsed());
+    // The stalled thread ends ~3 s in, verifies the checkpoint, and must not commit it.
+    until("the staging directory is removed", Duration::from_secs(20), || t.staging_entries() == 0).await;
+    assert!(!t.store.join("slow").exists(), "a push given up must not be stored");
+    let list = t.list().await;
+    assert!(list.checkpoints.iter().all(|c| c.version != "slow"), "{list:?}");
+    assert_eq!(t.scored().await.1, "checkpoint");
+}
+
+/// SIGTERM while a push is being verified: the push is answered UNAVAILABLE at once and the process exits
+/// well before the verification (stalled for a minute) would end.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_during_a_slow_verification_exits_promptly() {
+    let mut t = Admin::start_with_env(&[], &[("FAILPOINTS", "verify-stall=sleep(60000)")]).await;
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
+    let mut admin = t.admin().await;
+    let call = tokio::spawn(async move { push_messages(&mut admin, messages("slow", &good)).await });
+    until("the upload is staged", Duration::from_secs(10), || t.staging_entries() == 1).await;
+    // Let the upload finish and the verification start.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let stopping = Instant::now();
+    t.server.terminate();
+    let err = call.await.unwrap().unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable, "{err:?}");
+    assert!(err.message().contains("shutting down; version slow was not stored"), "{err:?}");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let status = loop {
+        if let Some(status) = t.server.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "still running 10 s after SIGTERM");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    println!("exited {status} {:?} after SIGTERM", stopping.elapsed());
+    assert!(status.success(), "{status}");
+    assert!(!t.store.join("slow").exists());
+}
+
+/// A power loss must never leave a version listed whose files are not on disk: every file of a pushed
+/// checkpoint, and its directory, are fsynced before the one rename that publishes it, and the store directory
+/// after it. Checked on the real process with strace.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pushed_version_is_on_disk_before_it_is_published() {
+    let trace_dir = tempfile::tempdir().unwrap();
+    let trace = trace_dir.path().join("strace.log");
+    let trace_arg = trace.to_str().unwrap();
+    let strace =
+        ["strace", "-f", "-qq", "-y", "-e", "trace=fsync,fdatasync,rename,renameat,renameat2", "-o", trace_arg];
+    let mut t = Admin::start_wrapped(&[], &[], &strace).await;
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
+    let mut admin = t.admin().await;
+    push_messages(&mut admin, messages("durable", &good)).await.expect("the push succeeds");
+    // SIGTERM to the server (strace's child); strace exits with it, its log complete.
+    let strace_pid = t.server.child.id().to_string();
+    let server_pid = std::process::Command::new("pgrep").args(["-P", &strace_pid]).output().unwrap();
+    let server_pid = String::from_utf8(server_pid.stdout).unwrap().trim().to_string();
+    assert!(!server_pid.is_empty(), "the server runs under strace");
+    std::process::Command::new("kill").args(["-TERM", &server_pid]).status().unwrap();
+    t.server.child.wait().unwrap();
+
+    let log = std::fs::read_to_string(&trace).unwrap();
+    let calls: Vec<&str> = log.lines().filter(|l| l.contains("= 0")).collect();
+    let stored = t.store.join("durable");
+    let stored = stored.to_str().unwrap();
+    let publish = calls
+        .iter()
+        .position(|l| l.contains("rename") && l.contains(&format!("\"{stored}\"")))
+        .unwrap_or_else(|| panic!("no rename into {stored} in the trace:\n{log}"));
+    let staged = calls[publish].split('"').nth(1).unwrap().to_string();
+    let synced_before =
+        |path: &str| calls[..publish].iter().any(|l| l.contains("fsync(") && l.contains(&format!("<{path}>")));
+    for name in std::fs::read_dir(t.store.join("durable")).unwrap().map(|e| e.unwrap().file_name()) {
+        let file = format!("{staged}/{}", name.to_str().unwrap());
+        assert!(synced_before(&file), "{file} is not fsynced before the version is published");
+    }
+    assert!(synced_before(&staged), "the checkpoint directory is not fsynced before it is published");
+    let store = t.store.to_str().unwrap();
+    assert!(
+        calls[publish..].iter().any(|l| l.contains("fsync(") && l.contains(&format!("<{store}>"))),
+        "the store directory is not fsynced after the rename"
+    );
 }
 
 /// `attempts` in all, waits of 100 ms, 200 ms, ... without jitter.

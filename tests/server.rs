@@ -236,37 +236,39 @@ async fn an_expired_request_is_dropped_before_compute() {
     client.score_candidates(request).await.expect("in time");
 }
 
+/// After a burst of calls that time out while queued, an idle server's `seeq_queue_depth` is back to 0 (it
+/// used to stay at the number of expired jobs).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_full_queue_answers_resource_exhausted_at_once() {
+async fn the_queue_depth_gauge_returns_to_zero_after_timed_out_calls() {
     let fx = Fixture::load();
     let server = TestServer::start(
         &fixture_checkpoint(),
-        &["--max-queue", "2", "--max-batch-size", "1", "--max-batch-delay-ms", "0"],
+        // A batch waits 300 ms for company (16 never come), so every 50 ms call expires in the queue.
+        &["--max-batch-size", "16", "--max-batch-delay-ms", "300", "--max-queue", "16"],
         &[],
     )
     .await;
     let client = server.client().await;
-    let handles: Vec<_> = (0..48)
+    let burst: Vec<_> = (0..8)
         .map(|i| {
-            let (mut c, r) = (client.clone(), score_request(&fx, "e_long_task_one_token", &format!("robot-{i}")));
-            tokio::spawn(async move { c.score_candidates(r).await })
+            let mut c = client.clone();
+            let mut request = tonic::Request::new(score_request(&fx, "a_all_cams_given", &format!("burst-{i}")));
+            request.set_timeout(Duration::from_millis(50));
+            tokio::spawn(async move { c.score_candidates(request).await })
         })
         .collect();
-    let mut exhausted = 0;
-    let mut ok = 0;
-    for h in handles {
-        match h.await.unwrap() {
-            Ok(_) => ok += 1,
-            Err(s) if s.code() == Code::ResourceExhausted => {
-                assert!(s.message().contains("queue is full"), "{}", s.message());
-                exhausted += 1
-            }
-            Err(s) => panic!("unexpected status {s:?}"),
-        }
+    for call in burst {
+        let status = call.await.unwrap().unwrap_err();
+        assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     }
-    assert!(exhausted > 0, "48 concurrent requests into a queue of 2 must overflow");
-    assert!(ok > 0);
-    assert!(server.metric("seeq_requests_total", &["reason=\"queue_full\""]) >= exhausted as f64);
+    common::until("the engine to drop every expired job", Duration::from_secs(10), || {
+        server.metric("seeq_jobs_dropped_total", &[]) >= 8.0
+    })
+    .await;
+    common::until("seeq_queue_depth to return to 0", Duration::from_secs(10), || {
+        server.metric("seeq_queue_depth", &[]) == 0.0
+    })
+    .await;
 }
 
 #[tokio::test]

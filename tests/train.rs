@@ -88,7 +88,7 @@ fn a_short_run_lowers_both_the_td_and_the_next_token_loss() {
     assert!(mean(&td[25..]) < 0.5 * mean(&td[..5]), "TD loss did not drop: {td:?}");
     assert!(mean(&ntp[25..]) < 0.7 * mean(&ntp[..5]), "NTP loss did not drop: {ntp:?}");
     assert!(history.iter().all(|s| s.grad_norm.is_finite() && s.lr == 2e-3));
-    assert!(dir.path().join("run/checkpoints/run-step-000030/model.safetensors").is_file());
+    assert!(saved_checkpoint(&dir.path().join("run"), 30).join("model.safetensors").is_file());
 }
 
 #[test]
@@ -102,7 +102,14 @@ fn a_restarted_run_resumes_from_its_last_save() {
     assert_eq!(resumed.step_index(), 2);
     resumed.run().unwrap();
     assert_eq!(resumed.step_index(), 3);
-    assert!(out.join("checkpoints/run-step-000003/config.json").is_file());
+    // The resumed run keeps its name: both checkpoints are `<run>-step-NNNNNN` of one run.
+    let (two, three) = (saved_checkpoint(&out, 2), saved_checkpoint(&out, 3));
+    let run = |p: &Path| p.file_name().unwrap().to_str().unwrap().rsplit_once("-step-").unwrap().0.to_string();
+    assert_eq!(run(&two), run(&three));
+    assert!(run(&two).starts_with("run-"), "{two:?}");
+    let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(three.join("config.json")).unwrap()).unwrap();
+    assert_eq!(saved["seeq"]["trained"]["steps"], serde_json::json!(3), "the lineage counts the resumed steps");
+    assert_eq!(saved["seeq"]["trained"]["objective"], serde_json::json!("seeq-td-bon"));
     // A different objective must not silently reuse the state.
     let other = TrainConfig { objective: Objective::SubtaskSarsa, ..cfg };
     assert!(Trainer::new(other).is_err());
@@ -168,7 +175,7 @@ fn every_objective_trains_a_step() {
         assert!(stats[0].td_loss.is_finite(), "{objective:?}");
         let spec = objective.spec();
         assert_eq!(stats[0].ntp_loss > 0.0, spec.ntp_weight > 0.0, "{objective:?}");
-        let config = out.join("checkpoints/").join(format!("{objective:?}-step-000001")).join("config.json");
+        let config = saved_checkpoint(&out, 1).join("config.json");
         let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(config).unwrap()).unwrap();
         assert_eq!(
             saved["seeq"]["subtask_conditioning"],
@@ -267,4 +274,16 @@ fn micro_batches_give_the_same_step_as_the_whole_batch() {
     // Adam's first step is ~lr * sign(g) per weight, so float rounding in the summed gradients shows up at
     // the 1e-5 level in Q after one step at lr 1e-3; a wrong accumulation (e.g. unweighted) is off by far more.
     assert!((q_whole - q_parts).abs() < 1e-4, "{q_whole} vs {q_parts}");
+}
+
+/// The checkpoint a run into `out` saved at `step` (`out/checkpoints/<run>-step-NNNNNN`, one per step).
+fn saved_checkpoint(out: &Path, step: usize) -> std::path::PathBuf {
+    let suffix = format!("-step-{step:06}");
+    let found: Vec<_> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_str().unwrap().ends_with(&suffix))
+        .collect();
+    assert_eq!(found.len(), 1, "checkpoints of step {step} in {}: {found:?}", out.display());
+    found[0].clone()
 }

@@ -1,5 +1,6 @@
 //! End to end: train a few steps against a running server and push; the served model version changes while
-//! a robot keeps scoring in a loop, with zero failed requests.
+//! a robot keeps scoring in a loop, with zero failed requests. Then what a push can meet: two runs sharing an
+//! `out` name, a server that refuses the push (the run fails, unless `push_failure = warn`), and TLS.
 
 mod common;
 
@@ -9,7 +10,7 @@ use std::sync::Arc;
 use common::server::TestServer;
 use common::{fixture_checkpoint, score_request, Fixture};
 use seeq::proto::v1 as pb;
-use seeq::train::config::{TrainConfig, Trainable};
+use seeq::train::config::{PushFailure, TrainConfig, Trainable};
 use seeq::train::synthetic::{write_synthetic_dataset, SyntheticSpec};
 use seeq::train::trainer::Trainer;
 
@@ -52,37 +53,134 @@ async fn training_pushes_new_versions_while_a_robot_scores_without_a_single_fail
         })
     };
 
-    let root = dir.path().join("dataset");
-    write_synthetic_dataset(&root, &SyntheticSpec::new(30, vec![60, 45]).with_candidates(4, 8, 1.0)).unwrap();
-    let cfg = TrainConfig {
-        dataset: Some(root),
-        init: Some(fixture_checkpoint().display().to_string()),
-        out: dir.path().join("run"),
-        embodiment: Some("aloha_eef".into()),
-        steps: 4,
-        batch_size: 2,
-        lr: 1e-3,
-        trainable: Trainable::Heads,
-        push: Some(format!("127.0.0.1:{}", server.grpc_port)),
-        admin_token_file: Some(token),
-        push_every: 2,
-        log_every: 0,
-        ..TrainConfig::default()
-    };
+    let cfg = TrainConfig { push_every: 2, ..train_config(dir.path(), "run", &server, &token) };
     std::thread::spawn(move || Trainer::new(cfg).unwrap().run().unwrap()).join().expect("training finishes");
 
     let mut client = server.client().await;
     let info = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner();
-    assert_eq!(info.model_version, "run-step-000004");
+    let last = info.model_version.clone();
+    assert!(last.starts_with("run-") && last.ends_with("-step-000004"), "{last}");
+    // The lineage of what is served: trained from the fixture (random weights) with the default objective.
+    let lineage = info.lineage.expect("GetModelInfo reports the lineage");
+    assert_eq!(lineage.trained_from, fixture_checkpoint().display().to_string());
+    assert_eq!((lineage.objective.as_str(), lineage.steps), ("seeq-td-bon", 4));
     // Let the robot see the last version, then stop it.
     common::until("the robot to be answered by the last version", std::time::Duration::from_secs(60), || {
-        *last_seen.lock().unwrap() == "run-step-000004"
+        *last_seen.lock().unwrap() == last
     })
     .await;
     stop.store(true, Ordering::Relaxed);
     let (versions, failures, calls) = robot.await.unwrap();
     assert!(failures.is_empty(), "{} of {calls} calls failed: {failures:?}", failures.len());
     assert_eq!(versions.first().map(String::as_str), Some("checkpoint"));
-    assert_eq!(versions.last().map(String::as_str), Some("run-step-000004"), "versions seen: {versions:?}");
-    assert!(server.metric("seeq_model_info", &["version=\"run-step-000004\""]) == 1.0);
+    assert_eq!(versions.last(), Some(&last), "versions seen: {versions:?}");
+    assert!(server.metric("seeq_model_info", &[&format!("version=\"{last}\"")]) == 1.0);
+}
+
+/// A 4-step heads-only run on a fresh synthetic dataset in `dir`, into `dir/<out>`, pushing to `server`.
+fn train_config(dir: &std::path::Path, out: &str, server: &TestServer, token: &std::path::Path) -> TrainConfig {
+    let root = dir.join(format!("{out}-dataset"));
+    write_synthetic_dataset(&root, &SyntheticSpec::new(30, vec![60, 45]).with_candidates(4, 8, 1.0)).unwrap();
+    TrainConfig {
+        dataset: Some(root),
+        init: Some(fixture_checkpoint().display().to_string()),
+        out: dir.join(out),
+        embodiment: Some("aloha_eef".into()),
+        steps: 4,
+        batch_size: 2,
+        lr: 1e-3,
+        trainable: Trainable::Heads,
+        push: Some(format!("127.0.0.1:{}", server.grpc_port)),
+        admin_token_file: Some(token.to_path_buf()),
+        log_every: 0,
+        ..TrainConfig::default()
+    }
+}
+
+fn train(cfg: TrainConfig) -> anyhow::Result<()> {
+    std::thread::spawn(move || Trainer::new(cfg)?.run().map(drop)).join().expect("training does not panic")
+}
+
+struct PushServer {
+    server: TestServer,
+    token: std::path::PathBuf,
+    dir: tempfile::TempDir,
+}
+
+async fn push_server(tls: bool) -> PushServer {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("admin-token");
+    std::fs::write(&token, "admin-token-for-the-e2e-test\n").unwrap();
+    let store = dir.path().join("store");
+    let mut args = vec![
+        "--admin-token-file".to_string(),
+        token.display().to_string(),
+        "--checkpoint-store".into(),
+        store.display().to_string(),
+    ];
+    if tls {
+        let (cert, key, _) = common::server::self_signed_cert(dir.path());
+        args.extend(["--tls-cert".into(), cert.display().to_string(), "--tls-key".into(), key.display().to_string()]);
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let server = if tls {
+        // TestServer's readiness probe speaks plaintext: wait for the port instead.
+        let (child, grpc_port) = common::server::spawn_serve(&fixture_checkpoint(), &args);
+        let server = TestServer { child, grpc_port, metrics_port: 0 };
+        common::until("the TLS server to listen", std::time::Duration::from_secs(60), || {
+            std::net::TcpStream::connect(("127.0.0.1", grpc_port)).is_ok()
+        })
+        .await;
+        server
+    } else {
+        TestServer::start(&fixture_checkpoint(), &args, &[]).await
+    };
+    PushServer { server, token, dir }
+}
+
+/// Two runs whose `out` directories share a name push versions that do not collide.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_runs_with_the_same_out_name_push_distinct_versions() {
+    let s = push_server(false).await;
+    let (a, b) = (s.dir.path().join("a"), s.dir.path().join("b"));
+    for parent in [&a, &b] {
+        std::fs::create_dir_all(parent).unwrap();
+        train(train_config(parent, "demo", &s.server, &s.token)).expect("the run and its push succeed");
+    }
+    let stored: Vec<String> = std::fs::read_dir(s.dir.path().join("store"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("demo-"))
+        .collect();
+    assert_eq!(stored.len(), 2, "{stored:?}");
+}
+
+/// A push the server refuses fails the run (non-zero exit), unless `push_failure = warn`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refused_final_push_fails_the_run_unless_told_to_warn() {
+    let s = push_server(false).await;
+    let wrong = s.dir.path().join("wrong-token");
+    std::fs::write(&wrong, "not-the-admin-token-at-all\n").unwrap();
+    let err = train(train_config(s.dir.path(), "refused", &s.server, &wrong)).expect_err("the push is refused");
+    let message = format!("{err:#}");
+    assert!(message.contains("the final checkpoint did not reach the server"), "{message}");
+    assert!(message.contains("PermissionDenied") || message.contains("permission"), "{message}");
+    let warn =
+        TrainConfig { push_failure: PushFailure::Warn, ..train_config(s.dir.path(), "warned", &s.server, &wrong) };
+    train(warn).expect("push_failure = warn keeps the run's exit status");
+}
+
+/// `--push https://...` with the CA file and name of a TLS server.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn train_pushes_to_a_tls_server_with_its_ca_file() {
+    let s = push_server(true).await;
+    let cfg = TrainConfig {
+        push_ca_file: Some(s.dir.path().join("cert.pem")),
+        push_tls_name: Some("localhost".into()),
+        ..train_config(s.dir.path(), "tls", &s.server, &s.token)
+    };
+    train(cfg).expect("the push over TLS succeeds");
+    let stored = std::fs::read_dir(s.dir.path().join("store")).unwrap();
+    let stored: Vec<_> = stored.map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    assert!(stored.iter().any(|n| n.starts_with("tls-") && n.ends_with("-step-000004")), "{stored:?}");
 }

@@ -9,6 +9,13 @@ if ! command -v cargo >/dev/null 2>&1 && [ -f "$HOME/.cargo/env" ]; then
   . "$HOME/.cargo/env"
 fi
 
+# strace: the checkpoint store's durability test traces the server's fsyncs and renames.
+if ! command -v strace >/dev/null 2>&1; then
+  echo "== installing strace"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq strace >/dev/null
+fi
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== layers import only downward"

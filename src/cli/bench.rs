@@ -43,11 +43,16 @@ pub struct BenchArgs {
     /// Seconds of load per run.
     #[arg(long, default_value_t = 10.0)]
     pub duration_s: f64,
+    /// With no --target: the in-process servers' max_queue (default: the serve default), to measure overload.
+    #[arg(long)]
+    pub max_queue: Option<usize>,
 }
 
 #[derive(Debug, Default)]
 struct Tally {
     latencies: Vec<Duration>,
+    /// How long RESOURCE_EXHAUSTED answers took (overload is refused; it must be refused fast).
+    refused: Vec<Duration>,
     candidates: usize,
     errors: usize,
     first_error: Option<String>,
@@ -65,6 +70,28 @@ pub struct BenchReport {
     pub candidates_per_s: f64,
     pub mean_batch: Option<f64>,
     pub first_error: Option<String>,
+    /// Calls answered RESOURCE_EXHAUSTED, and the median and p99 time to that answer.
+    pub refused: usize,
+    pub refused_p50_ms: f64,
+    pub refused_p99_ms: f64,
+    /// Calls the fleet would have made at its rate (robots x rate x duration).
+    pub offered: usize,
+}
+
+impl BenchReport {
+    /// Robots wait for each reply before their next call, so a saturated server (or load generator) makes
+    /// fewer calls than offered: then the figures are of a closed loop, not of the asked-for rate.
+    pub fn shortfall(&self) -> Option<String> {
+        (self.requests * 10 < self.offered * 9).then(|| {
+            format!(
+                "WARNING: the offered load was not reached: {} of {} calls made ({:.0}%); the server or this machine \
+                 is saturated, so these figures are of a closed loop, not of the asked-for rate",
+                self.requests,
+                self.offered,
+                100.0 * self.requests as f64 / self.offered.max(1) as f64
+            )
+        })
+    }
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> f64 {
@@ -160,6 +187,13 @@ async fn robot(
                 subtask = Some(r.subtask).filter(|s| !s.is_empty()).or(Some("reach".into()));
             }
             Err(status) => {
+                if status.code() == tonic::Code::ResourceExhausted {
+                    t.refused.push(elapsed);
+                    drop(t);
+                    // A refused robot backs off before its next call, as the clients do.
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
                 t.errors += 1;
                 t.first_error.get_or_insert_with(|| format!("{:?}: {}", status.code(), status.message()));
             }
@@ -191,9 +225,13 @@ async fn run_phase(
     let mean_batch = metrics.zip(before).map(|(m, before)| mean_batch(&before, &m()));
     let mut t = std::mem::take(&mut *tally.lock().await);
     t.latencies.sort();
+    t.refused.sort();
     Ok(BenchReport {
         label: label.into(),
-        requests: t.latencies.len() + t.errors,
+        requests: t.latencies.len() + t.errors + t.refused.len(),
+        refused: t.refused.len(),
+        refused_p50_ms: percentile(&t.refused, 0.5),
+        refused_p99_ms: percentile(&t.refused, 0.99),
         errors: t.errors,
         p50_ms: percentile(&t.latencies, 0.5),
         p90_ms: percentile(&t.latencies, 0.9),
@@ -201,6 +239,7 @@ async fn run_phase(
         candidates_per_s: t.candidates as f64 / wall,
         mean_batch,
         first_error: t.first_error,
+        offered: (args.robots as f64 * args.rate_hz * args.duration_s).round() as usize,
     })
 }
 
@@ -248,6 +287,7 @@ pub async fn run(args: BenchArgs) -> anyhow::Result<Vec<BenchReport>> {
             checkpoint: args.checkpoint.clone(),
             max_batch_size,
             max_batch_delay_ms: 5,
+            max_queue: args.max_queue.unwrap_or(ServeConfig::default().max_queue),
             ..ServeConfig::default()
         };
         let (addr, stop) = spawn_server(config).await?;
@@ -275,5 +315,45 @@ pub fn print(args: &BenchArgs, reports: &[BenchReport]) {
         if let Some(e) = &r.first_error {
             println!("  first error: {e}");
         }
+        if r.refused > 0 {
+            println!(
+                "  {} calls refused (RESOURCE_EXHAUSTED, retried after 50 ms): p50 {:.2} ms, p99 {:.2} ms to the answer",
+                r.refused, r.refused_p50_ms, r.refused_p99_ms
+            );
+        }
+        if let Some(warning) = r.shortfall() {
+            println!("  {warning}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(requests: usize, offered: usize) -> BenchReport {
+        BenchReport {
+            label: "batched".into(),
+            requests,
+            errors: 0,
+            p50_ms: 1.0,
+            p90_ms: 1.0,
+            p99_ms: 1.0,
+            candidates_per_s: 1.0,
+            mean_batch: None,
+            first_error: None,
+            refused: 0,
+            refused_p50_ms: f64::NAN,
+            refused_p99_ms: f64::NAN,
+            offered,
+        }
+    }
+
+    #[test]
+    fn a_load_that_was_not_offered_is_called_out() {
+        let warning = report(32, 80).shortfall().expect("32 of 80 calls is a shortfall");
+        assert!(warning.contains("32 of 80 calls made (40%)"), "{warning}");
+        assert_eq!(report(78, 80).shortfall(), None, "within 10% of the offered load");
+        assert_eq!(report(80, 80).shortfall(), None);
     }
 }

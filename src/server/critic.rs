@@ -12,7 +12,7 @@ use super::status::Failure;
 use super::transport::{Admitted, Deadline};
 use crate::engine::{Admission, EngineError, ModelSlot, ServedModel};
 use crate::model::{best_index, CriticInput};
-use crate::preprocess::{ImageData, RawCandidates, RawObservation};
+use crate::preprocess::{ImageData, Preprocessor, RawCandidates, RawObservation};
 use crate::proto::v1::critic_service_server::CriticService;
 use crate::proto::v1::{self as pb, image::Data};
 
@@ -50,6 +50,27 @@ fn observation_of(obs: &pb::Observation) -> Result<RawObservation<'_>, Failure> 
         })
         .collect::<Result<_, _>>()?;
     Ok(RawObservation { task: &obs.task, embodiment: &obs.embodiment, images })
+}
+
+/// A DecodeSubtask request as model input, or the INVALID_ARGUMENT that says what is wrong with it.
+pub fn prepare_decode(preprocessor: &Preprocessor, r: &pb::DecodeSubtaskRequest) -> Result<CriticInput, Failure> {
+    let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
+    Ok(preprocessor.prepare(&observation_of(obs)?, None, None)?)
+}
+
+/// A ScoreCandidates request as model input, or the INVALID_ARGUMENT that says what is wrong with it.
+pub fn prepare_score(preprocessor: &Preprocessor, r: &pb::ScoreCandidatesRequest) -> Result<CriticInput, Failure> {
+    let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
+    let c = r.candidates.as_ref().ok_or_else(|| Failure::invalid("candidates: required"))?;
+    let raw = RawCandidates {
+        count: c.count as usize,
+        steps: c.steps as usize,
+        dims: c.dims as usize,
+        values: &c.values,
+        valid_steps: r.valid_steps.map(|v| v as usize),
+        normalized: r.normalized,
+    };
+    Ok(preprocessor.prepare(&observation_of(obs)?, r.subtask.as_deref(), Some(&raw))?)
 }
 
 impl CriticApi {
@@ -111,12 +132,7 @@ impl CriticApi {
     }
 
     async fn decode(&self, request: Request<pb::DecodeSubtaskRequest>) -> Result<pb::DecodeSubtaskResponse, Failure> {
-        let (out, _, model) = self
-            .run(request, |m, r| {
-                let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
-                Ok(m.critic.preprocessor.prepare(&observation_of(obs)?, None, None)?)
-            })
-            .await?;
+        let (out, _, model) = self.run(request, |m, r| prepare_decode(&m.critic.preprocessor, r)).await?;
         Ok(pb::DecodeSubtaskResponse {
             subtask: model.critic.preprocessor.prompt().decode(&out.subtask_ids),
             model_version: model.version.clone(),
@@ -127,21 +143,7 @@ impl CriticApi {
         &self,
         request: Request<pb::ScoreCandidatesRequest>,
     ) -> Result<pb::ScoreCandidatesResponse, Failure> {
-        let (out, request, model) = self
-            .run(request, |m, r| {
-                let obs = r.observation.as_ref().ok_or_else(|| Failure::invalid("observation: required"))?;
-                let c = r.candidates.as_ref().ok_or_else(|| Failure::invalid("candidates: required"))?;
-                let raw = RawCandidates {
-                    count: c.count as usize,
-                    steps: c.steps as usize,
-                    dims: c.dims as usize,
-                    values: &c.values,
-                    valid_steps: r.valid_steps.map(|v| v as usize),
-                    normalized: r.normalized,
-                };
-                Ok(m.critic.preprocessor.prepare(&observation_of(obs)?, r.subtask.as_deref(), Some(&raw))?)
-            })
-            .await?;
+        let (out, request, model) = self.run(request, |m, r| prepare_score(&m.critic.preprocessor, r)).await?;
         let q_values = out.q_values.unwrap_or_default();
         let subtask = match request.subtask {
             Some(given) => given,

@@ -117,7 +117,8 @@ pub async fn serve(
     if !admins.is_empty() {
         tracing::info!(store = %admin_config.store.display(), "checkpoint push is on (seeq.v1.CheckpointService)");
     }
-    let checkpoints = admin::service(admin_config, slot.clone(), &robots, &admins)?;
+    let (shutting_down, shutdown_seen) = tokio::sync::watch::channel(false);
+    let checkpoints = admin::service(admin_config, slot.clone(), &robots, &admins, shutdown_seen)?;
     let preprocess_permits = match config.max_concurrent_preprocess {
         0 => std::thread::available_parallelism().map_or(2, |n| n.get()),
         n => n,
@@ -168,6 +169,7 @@ pub async fn serve(
         }
         drain_health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
         drain_health.set_service_status("", ServingStatus::NotServing).await;
+        let _ = shutting_down.send(true);
         drain_started.notify_one();
     };
     let in_flight = calls.in_flight();

@@ -21,8 +21,19 @@ pub enum Trainable {
     Heads,
 }
 
+/// What a failed final push does to `seeq train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PushFailure {
+    /// Exit non-zero: the checkpoint the run was for never reached the fleet.
+    #[default]
+    Fail,
+    /// Log it and exit 0 (the checkpoints are on disk; push them later with the admin service).
+    Warn,
+}
+
 layered_config! { TrainArgs => TrainConfig {
-    /// Output directory: checkpoints/step-NNNNNN/ and resume/.
+    /// Output directory: checkpoints/<run>-step-NNNNNN/ and resume/.
     out: PathBuf = PathBuf::from("runs/seeq"), "SEEQ_TRAIN_OUT";
     /// Optimiser steps.
     steps: usize = 1000, "SEEQ_TRAIN_STEPS";
@@ -59,6 +70,9 @@ layered_config! { TrainArgs => TrainConfig {
     subtask_column: String = "subtask_annotation".into(), "SEEQ_TRAIN_SUBTASK_COLUMN";
     /// Push (and save) every this many steps; 0 = only at the end.
     push_every: usize = 0, "SEEQ_TRAIN_PUSH_EVERY";
+    /// fail: exit non-zero when the final push fails (after its retries); warn: log it and exit 0.
+    /// Intermediate pushes that fail are logged and never stop training.
+    push_failure: PushFailure = PushFailure::Fail, "SEEQ_TRAIN_PUSH_FAILURE";
     /// Log every this many steps.
     log_every: usize = 10, "SEEQ_TRAIN_LOG_EVERY";
     /// Seed of the sampler.
@@ -74,10 +88,15 @@ layered_config! { TrainArgs => TrainConfig {
     embodiment: String, "SEEQ_TRAIN_EMBODIMENT";
     /// Camera mapping `critic_camera=dataset_feature,...`; unset = features named observation.images.<camera>.
     cameras: String, "SEEQ_TRAIN_CAMERAS";
-    /// Server to push checkpoints to (host:port); unset = no pushes.
+    /// Server to push checkpoints to (host:port, or https://host:port for TLS); unset = no pushes.
     push: String, "SEEQ_TRAIN_PUSH";
     /// File holding the server's admin token.
     admin_token_file: PathBuf, "SEEQ_TRAIN_ADMIN_TOKEN_FILE";
+    /// PEM file of the CA to trust for the push server's certificate (turns TLS on); unset = the Mozilla roots
+    /// for https:// targets.
+    push_ca_file: PathBuf, "SEEQ_TRAIN_PUSH_CA_FILE";
+    /// Name the push server's certificate must carry, when not the target's host.
+    push_tls_name: String, "SEEQ_TRAIN_PUSH_TLS_NAME";
 }}
 
 impl TrainConfig {

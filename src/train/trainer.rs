@@ -4,6 +4,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -14,12 +15,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::chunks::{chunk_at, subtask_end, valid_steps, ACTION_DIM};
-use super::config::{TrainConfig, Trainable};
+use super::config::{PushFailure, TrainConfig, Trainable};
 use super::dataset::{CachedCandidates, DatasetSpec, LeRobotDataset};
 use super::objective::{transition, Backup, Clock, ObjectiveSpec, Scope, Transition};
 use super::optim::{ema_update, AdamW, AdamWParams, CosineSchedule};
 use crate::load::CheckpointSource;
 use crate::model::checkpoint::write::{write_checkpoint, CheckpointContents};
+use crate::model::config::TrainedFrom;
 use crate::model::{CheckpointConfig, Critic, CriticInput, TensorPrefixes};
 use crate::preprocess::{ImageData, Preprocessor, RawCandidates, RawObservation};
 
@@ -61,6 +63,16 @@ pub struct Trainer {
     rng: ChaCha8Rng,
     step: usize,
     device: Device,
+    /// This run's name: the `out` directory's name and a random suffix drawn when the run starts (kept on
+    /// resume), so that versions pushed by two runs into the same `out` never collide.
+    run: String,
+    /// What this run trains from, recorded in every checkpoint it writes.
+    lineage: TrainedFrom,
+}
+
+/// The name of the `out` directory, which starts every run's name.
+fn out_name(out: &Path) -> String {
+    out.file_name().map_or("seeq".into(), |n| n.to_string_lossy().into_owned())
 }
 
 fn resume_dir(out: &Path) -> PathBuf {
@@ -89,6 +101,9 @@ struct ResumeState {
     /// written before it was recorded, which then reseed from the step.
     #[serde(default)]
     sampler_word_pos: Option<String>,
+    /// The run's name; absent in resume states written before runs were named (then: `out`'s name).
+    #[serde(default)]
+    run: Option<String>,
 }
 
 /// Whether `name` is updated under `mode`.
@@ -111,6 +126,12 @@ impl Trainer {
             s
         };
         let mut source = CheckpointSource::open(cfg.init.as_deref())?;
+        let lineage = TrainedFrom {
+            init: cfg.init.clone().unwrap_or_else(|| "the built-in demo critic".into()),
+            init_random: source.config.seeq.demo || source.config.seeq.trained.as_ref().is_some_and(|t| t.init_random),
+            objective: serde_json::to_value(cfg.objective)?.as_str().unwrap_or_default().to_string(),
+            steps: 0,
+        };
         source.config.seeq.subtask_conditioning = spec.subtask_conditioning;
         source.config.seeq.network = "target".into();
         source.config.seeq.demo = false;
@@ -196,6 +217,7 @@ impl Trainer {
         let schedule = CosineSchedule { peak: cfg.lr, end: cfg.lr_end, warmup: cfg.warmup_steps, total: cfg.steps };
         let clock = Clock { reference_hz: cfg.reference_hz, chunk_seconds: model_cfg.seeq.chunk_seconds };
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let run = format!("{}-{:08x}", out_name(&cfg.out), rand::random::<u32>());
         let mut trainer = Self {
             cfg,
             spec,
@@ -216,6 +238,8 @@ impl Trainer {
             rng,
             step: 0,
             device,
+            run,
+            lineage,
         };
         trainer.try_resume()?;
         tracing::info!(
@@ -417,17 +441,19 @@ impl Trainer {
             .collect()
     }
 
-    /// Writes the target network as a checkpoint directory `out/checkpoints/<version>` and returns it.
+    /// Writes the target network as a checkpoint directory `out/checkpoints/<run>-step-NNNNNN` (also its
+    /// version) with its lineage, and returns both.
     pub fn save_checkpoint(&self) -> anyhow::Result<(String, PathBuf)> {
-        let run = self.cfg.out.file_name().map_or("seeq".into(), |n| n.to_string_lossy().into_owned());
-        let version = format!("{run}-step-{:06}", self.step);
+        let version = format!("{}-step-{:06}", self.run, self.step);
         let dir = self.cfg.out.join("checkpoints").join(&version);
         let tokenizer_json = std::fs::read(&self.source.files.tokenizer)?;
         let norm_stats_json = std::fs::read(&self.source.files.norm_stats)?;
+        let mut config = self.model_cfg.clone();
+        config.seeq.trained = Some(TrainedFrom { steps: self.step as u64, ..self.lineage.clone() });
         write_checkpoint(
             &dir,
             &CheckpointContents {
-                config: &self.model_cfg,
+                config: &config,
                 tensors: &self.target_tensors(),
                 tokenizer_json: &tokenizer_json,
                 norm_stats_json: &norm_stats_json,
@@ -457,6 +483,7 @@ impl Trainer {
             objective: self.cfg.objective,
             trainable: self.cfg.trainable,
             sampler_word_pos: Some(state.sampler_word_pos.to_string()),
+            run: Some(self.run.clone()),
         };
         crate::durable::write_dir(&resume_dir(&self.cfg.out), |dir| {
             candle_core::safetensors::save(&state.online, dir.join("online.safetensors"))?;
@@ -485,6 +512,7 @@ impl Trainer {
         }
         self.opt.restore(&load("optimizer.safetensors")?, state.step)?;
         self.step = state.step;
+        self.run = state.run.unwrap_or_else(|| out_name(&self.cfg.out));
         self.rng = match &state.sampler_word_pos {
             Some(pos) => {
                 let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
@@ -498,16 +526,18 @@ impl Trainer {
     }
 
     /// Trains to `steps`, saving and pushing every `push_every` steps and at the end. Pushes run in the
-    /// background with retries; a server that cannot be reached is logged, never fatal.
+    /// background, one after the other, with retries; a failed intermediate push is logged and training goes
+    /// on. A failed final push is an error (`push_failure = fail`, the default) or a warning (`warn`).
     pub fn run(&mut self) -> anyhow::Result<Vec<StepStats>> {
         let runtime = tokio::runtime::Runtime::new()?;
-        let mut pushes: Vec<tokio::task::JoinHandle<()>> = Vec::new();
+        let mut pushes: Vec<tokio::task::JoinHandle<anyhow::Result<()>>> = Vec::new();
         let admin_token = match &self.cfg.admin_token_file {
             None => String::new(),
             Some(file) => {
                 crate::push::read_token_file(file)?.into_iter().next().context("the admin token file is empty")?
             }
         };
+        let push_options = Arc::new(self.push_options()?);
         let mut history = Vec::new();
         let started = Instant::now();
         let first = self.step;
@@ -530,17 +560,20 @@ impl Trainer {
             if at_push || self.step == self.cfg.steps {
                 let (version, dir) = self.save_checkpoint()?;
                 tracing::info!(%version, dir = %dir.display(), "saved checkpoint");
-                if let Some(target) = self.cfg.push.clone() {
-                    let token = admin_token.clone();
+                if let Some(target) = self.push_target() {
+                    let (token, options) = (admin_token.clone(), push_options.clone());
                     let previous = pushes.pop();
                     pushes.push(runtime.spawn(async move {
                         if let Some(p) = previous {
-                            let _ = p.await;
+                            if let Ok(Err(e)) = p.await {
+                                tracing::warn!("an earlier push failed, training goes on: {e:#}");
+                            }
                         }
-                        match crate::push::push_checkpoint(&target, &token, &dir, &version, &Default::default()).await {
-                            Ok(receipt) => tracing::info!(version = %receipt.version, activated = receipt.activated, "pushed checkpoint"),
-                            Err(e) => tracing::warn!(%version, "push failed, training goes on: {e:#}"),
-                        }
+                        let receipt = crate::push::push_checkpoint(&target, &token, &dir, &version, &options)
+                            .await
+                            .with_context(|| format!("pushing {version} to {target}"))?;
+                        tracing::info!(version = %receipt.version, activated = receipt.activated, "pushed checkpoint");
+                        Ok(())
                     }));
                 }
             }
@@ -552,9 +585,36 @@ impl Trainer {
             steps_per_s = (self.step - first) as f64 / secs,
             "training done"
         );
-        for p in pushes {
-            runtime.block_on(p)?;
+        // The last push waits for the ones before it, so its outcome is the final push's.
+        if let Some(last) = pushes.pop() {
+            match (runtime.block_on(last)?, self.cfg.push_failure) {
+                (Ok(()), _) => {}
+                (Err(e), PushFailure::Fail) => {
+                    return Err(e.context(
+                        "the final checkpoint did not reach the server (it is saved under out/checkpoints/; push it \
+                         again, or pass --push-failure warn to accept this)",
+                    ))
+                }
+                (Err(e), PushFailure::Warn) => tracing::warn!("the final push failed (push_failure = warn): {e:#}"),
+            }
         }
         Ok(history)
+    }
+
+    /// Where to push, if anywhere: with a CA file, a bare host:port means https.
+    fn push_target(&self) -> Option<String> {
+        let target = self.cfg.push.clone()?;
+        let tls = self.cfg.push_ca_file.is_some() && !target.contains("://");
+        Some(if tls { format!("https://{target}") } else { target })
+    }
+
+    fn push_options(&self) -> anyhow::Result<crate::push::PushOptions> {
+        let tls_ca_pem = match &self.cfg.push_ca_file {
+            None => None,
+            Some(file) => {
+                Some(std::fs::read(file).with_context(|| format!("reading push_ca_file {}", file.display()))?)
+            }
+        };
+        Ok(crate::push::PushOptions { tls_ca_pem, tls_domain: self.cfg.push_tls_name.clone(), ..Default::default() })
     }
 }

@@ -24,9 +24,18 @@ pub fn self_signed_cert(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, 
     (cert_path, key_path, cert.cert.pem())
 }
 
-/// The `seeq serve` command on loopback ports with `checkpoint` and `extra` flags.
-fn serve_command(checkpoint: &Path, grpc_port: u16, metrics_port: u16, extra: &[&str]) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_seeq"));
+/// The `seeq serve` command on loopback ports with `checkpoint` and `extra` flags, run through `wrapper` (a
+/// command prefix: util-linux `prlimit`, which execs the server in its own process, or strace) if any.
+fn serve_command(checkpoint: &Path, grpc_port: u16, metrics_port: u16, extra: &[&str], wrapper: &[&str]) -> Command {
+    let bin = env!("CARGO_BIN_EXE_seeq");
+    let mut cmd = match wrapper.split_first() {
+        None => Command::new(bin),
+        Some((program, args)) => {
+            let mut cmd = Command::new(program);
+            cmd.args(args).arg(bin);
+            cmd
+        }
+    };
     cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
         .args([
             "--grpc-addr",
@@ -45,7 +54,7 @@ fn serve_command(checkpoint: &Path, grpc_port: u16, metrics_port: u16, extra: &[
 /// `seeq serve` on free loopback ports with `extra` flags, not waited for: (process, gRPC port).
 pub fn spawn_serve(checkpoint: &Path, extra: &[&str]) -> (Child, u16) {
     let grpc_port = free_port();
-    (serve_command(checkpoint, grpc_port, free_port(), extra).spawn().expect("seeq serve starts"), grpc_port)
+    (serve_command(checkpoint, grpc_port, free_port(), extra, &[]).spawn().expect("seeq serve starts"), grpc_port)
 }
 
 pub struct TestServer {
@@ -54,13 +63,33 @@ pub struct TestServer {
     pub metrics_port: u16,
 }
 
+/// A server outlives nothing: the test's end (or panic) kills it, so no test leaves processes behind.
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 impl TestServer {
     /// Starts `seeq serve` on free loopback ports with `checkpoint` and extra flags, and waits until it
     /// reports SERVING. A port taken between probing and binding (tests run in parallel) means a retry.
     pub async fn start(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)]) -> Self {
+        Self::start_wrapped(checkpoint, extra, envs, &[]).await
+    }
+
+    /// [`TestServer::start`] under an open-files limit of `nofile`.
+    pub async fn start_with_nofile(checkpoint: &Path, extra: &[&str], nofile: u32) -> Self {
+        Self::start_wrapped(checkpoint, extra, &[], &["prlimit", &format!("--nofile={nofile}:{nofile}")]).await
+    }
+
+    /// [`TestServer::start`] with the process run through the command prefix `wrapper`.
+    pub async fn start_wrapped(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)], wrapper: &[&str]) -> Self {
         for _ in 0..5 {
             let (grpc_port, metrics_port) = (free_port(), free_port());
-            let mut cmd = serve_command(checkpoint, grpc_port, metrics_port, extra);
+            let mut cmd = serve_command(checkpoint, grpc_port, metrics_port, extra, wrapper);
             for (k, v) in envs {
                 cmd.env(k, v);
             }
@@ -133,11 +162,86 @@ impl TestServer {
     pub fn terminate(&mut self) {
         let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
     }
+
+    /// Peak resident memory of the server process so far, in MiB (VmHWM).
+    pub fn peak_rss_mib(&self) -> f64 {
+        proc_status_kib(self.child.id(), "VmHWM") / 1024.0
+    }
+
+    /// CPU time the server process has used, in seconds.
+    pub fn cpu_seconds(&self) -> f64 {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        // Fields after the command name (which is in parentheses): utime and stime are the 12th and 13th.
+        let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+        let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
+        ticks / 100.0 // USER_HZ
+    }
 }
 
-impl Drop for TestServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+/// A `VmXxx` line of /proc/<pid>/status, in KiB.
+pub fn proc_status_kib(pid: u32, key: &str) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = status.lines().find(|l| l.starts_with(&format!("{key}:"))).unwrap_or_else(|| panic!("no {key}"));
+    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+/// One gRPC call sent by hand over HTTP/2 (h2), for what a tonic client cannot send: arbitrary headers
+/// (`grpc-timeout: 0n`), bytes that are not a valid message, bodies that never end.
+pub struct RawCall {
+    pub response: h2::client::ResponseFuture,
+    pub body: h2::SendStream<bytes::Bytes>,
+}
+
+/// An HTTP/2 connection to `port` for raw calls.
+pub async fn raw_connection(port: u16) -> h2::client::SendRequest<bytes::Bytes> {
+    let tcp = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.unwrap();
+    let (client, connection) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(async move {
+        let _ = connection.await;
+    });
+    client
+}
+
+/// Starts a call of `path` with `headers` on `client`; the body is then the caller's. h2 queues a request
+/// beyond the server's stream limit without opening it, and makes the next request on the same handle wait
+/// until that one is opened.
+pub async fn raw_call_on(
+    client: &mut h2::client::SendRequest<bytes::Bytes>,
+    port: u16,
+    path: &str,
+    headers: &[(&str, &str)],
+) -> RawCall {
+    std::future::poll_fn(|cx| client.poll_ready(cx)).await.unwrap();
+    let mut request = http::Request::post(format!("http://127.0.0.1:{port}{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers");
+    for (k, v) in headers {
+        request = request.header(*k, *v);
     }
+    let (response, body) = client.send_request(request.body(()).unwrap(), false).unwrap();
+    RawCall { response, body }
+}
+
+/// [`raw_call_on`] on a connection of its own.
+pub async fn raw_call(port: u16, path: &str, headers: &[(&str, &str)]) -> RawCall {
+    raw_call_on(&mut raw_connection(port).await, port, path, headers).await
+}
+
+/// The grpc-status and grpc-message of a raw call's answer (headers of a trailers-only answer, else trailers).
+pub async fn raw_status(response: h2::client::ResponseFuture) -> (i32, String) {
+    let response = response.await.unwrap();
+    let pick = |h: &http::HeaderMap| {
+        let code = h.get("grpc-status")?.to_str().ok()?.parse().ok()?;
+        let message = h.get("grpc-message").and_then(|m| m.to_str().ok()).unwrap_or("");
+        Some((code, percent_encoding::percent_decode_str(message).decode_utf8_lossy().into_owned()))
+    };
+    if let Some(found) = pick(response.headers()) {
+        return found;
+    }
+    let mut body = response.into_body();
+    while let Some(chunk) = body.data().await {
+        let _ = chunk;
+    }
+    let trailers = body.trailers().await.unwrap().expect("trailers");
+    pick(&trailers).expect("grpc-status in the trailers")
 }

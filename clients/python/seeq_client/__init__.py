@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 
 from ._proto import critic_pb2 as pb  # noqa: E402  (the generated messages, for the raw layer)
 from .client import (  # noqa: E402
+    ActionSpace,
     CriticClient,
     DecodeResult,
     ModelInfo,
@@ -20,18 +21,29 @@ from .client import (  # noqa: E402
     make_observation,
 )
 from .errors import (  # noqa: E402
+    AbortedError,
+    AlreadyExistsError,
+    CancelledError,
     CriticError,
+    DataLossError,
     DeadlineExceededError,
+    FailedPreconditionError,
+    InternalError,
     InvalidArgumentError,
+    NotFoundError,
+    OutOfRangeError,
     PermissionDeniedError,
     ResourceExhaustedError,
     UnauthenticatedError,
     UnavailableError,
+    UnimplementedError,
+    UnknownError,
 )
-from .steering import SteeredPolicy, chunkwise_delta  # noqa: E402
+from .steering import ACTION_SPACES, SteeredPolicy, chunkwise_delta  # noqa: E402
 
 __all__ = [
     "pb",
+    "ActionSpace",
     "CriticClient",
     "DecodeResult",
     "ModelInfo",
@@ -40,13 +52,24 @@ __all__ = [
     "encode_image",
     "make_candidates",
     "make_observation",
+    "AbortedError",
+    "AlreadyExistsError",
+    "CancelledError",
     "CriticError",
+    "DataLossError",
     "DeadlineExceededError",
+    "FailedPreconditionError",
+    "InternalError",
     "InvalidArgumentError",
+    "NotFoundError",
+    "OutOfRangeError",
     "PermissionDeniedError",
     "ResourceExhaustedError",
     "UnauthenticatedError",
     "UnavailableError",
+    "UnimplementedError",
+    "UnknownError",
+    "ACTION_SPACES",
     "SteeredPolicy",
     "chunkwise_delta",
 ]

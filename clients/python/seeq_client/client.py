@@ -6,7 +6,7 @@ import dataclasses
 import io
 import random
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Callable, Union
 
 import grpc
@@ -23,6 +23,15 @@ IMAGE_FORMATS = ("raw", "jpeg", "png")
 
 
 @dataclasses.dataclass(frozen=True)
+class ActionSpace:
+    """What the values of one action step mean. `kind` "eef_chunk_delta" (SeeQ): end-effector poses as
+    chunk-wise deltas w.r.t. the current state (SPEC §3); "" from a server too old to say."""
+
+    kind: str
+    dimension_names: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
 class ModelInfo:
     """What the server hosts (GetModelInfo), to shape requests with."""
 
@@ -35,6 +44,7 @@ class ModelInfo:
     demo: bool
     image_size: int
     max_subtask_tokens: int
+    action_space: ActionSpace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +123,14 @@ def make_observation(
     )
 
 
+def default_embodiment(embodiments: Sequence[str]) -> str:
+    """The embodiment to use when the caller names none: the critic's only one ("" when it has none, for the
+    server to refuse); with several, a ValueError naming them, since each has its own normalization."""
+    if len(embodiments) > 1:
+        raise ValueError(f"embodiment: the critic has several, {list(embodiments)}; name one with embodiment=...")
+    return embodiments[0] if embodiments else ""
+
+
 def make_candidates(candidates: Any) -> pb.ActionCandidates:
     """N x H x D candidate chunks (anything numpy converts) as ActionCandidates (float32, row-major)."""
     array = np.asarray(candidates, dtype=np.float32)
@@ -171,6 +189,7 @@ class CriticClient:
         else:
             self._channel = grpc.insecure_channel(target, options=opts)
         self._stub = pb_grpc.CriticServiceStub(self._channel)
+        self._info: ModelInfo | None = None
 
     def close(self) -> None:
         self._channel.close()
@@ -184,8 +203,9 @@ class CriticClient:
     # -- RPCs ---------------------------------------------------------------------------------------------
 
     def model_info(self, *, timeout: float | None = ...) -> ModelInfo:  # type: ignore[assignment]
+        """What the server hosts; also remembered, for `score`'s default embodiment."""
         r = self.call("GetModelInfo", pb.GetModelInfoRequest(), timeout=timeout)
-        return ModelInfo(
+        info = ModelInfo(
             model_version=r.model_version,
             camera_names=tuple(r.camera_names),
             action_dim=r.action_dim,
@@ -195,7 +215,10 @@ class CriticClient:
             demo=r.demo,
             image_size=r.image_size,
             max_subtask_tokens=r.max_subtask_tokens,
+            action_space=ActionSpace(kind=r.action_space.kind, dimension_names=tuple(r.action_space.dimension_names)),
         )
+        self._info = info
+        return info
 
     def decode_subtask(
         self,
@@ -231,11 +254,16 @@ class CriticClient:
         timeout: float | None = ...,  # type: ignore[assignment]
     ) -> ScoreResult:
         """Scores N x H x D candidate chunks. Without `subtask` the critic decodes it first (same prefix pass)
-        and returns it in the result, to be passed back on the next calls."""
+        and returns it in the result, to be passed back on the next calls. Without `embodiment`, un-normalized
+        actions are normalized for the critic's only embodiment (a ValueError when it has several)."""
         obs = make_observation(
             images, task, embodiment=embodiment, robot_id=robot_id, image_format=image_format, jpeg_quality=jpeg_quality
         )
         request = pb.ScoreCandidatesRequest(observation=obs, candidates=make_candidates(candidates), normalized=normalized)
+        if not embodiment and not normalized:
+            # Asked once per client, not per call; model_info() refreshes it.
+            info = self._info or self.model_info(timeout=timeout)
+            request.observation.embodiment = default_embodiment(info.embodiments)
         if subtask is not None:
             request.subtask = subtask
         if valid_steps is not None:

@@ -8,7 +8,8 @@ import grpc
 class CriticError(Exception):
     """A call to the critic failed. `code` is the gRPC status code, `message` the server's own text.
 
-    Subclasses name the codes a robot is expected to handle; any other code raises CriticError itself.
+    Every status code has its subclass (`InvalidArgumentError`, ...), so a robot can catch exactly the ones it
+    handles and let the rest through as CriticError.
     """
 
     code: grpc.StatusCode = grpc.StatusCode.UNKNOWN
@@ -59,15 +60,86 @@ class UnavailableError(CriticError):
     code = grpc.StatusCode.UNAVAILABLE
 
 
+class CancelledError(CriticError):
+    """CANCELLED: the call was cancelled before the critic answered."""
+
+    code = grpc.StatusCode.CANCELLED
+
+
+class UnknownError(CriticError):
+    """UNKNOWN: the call failed without a status of its own (e.g. an error outside the server's handlers)."""
+
+    code = grpc.StatusCode.UNKNOWN
+
+
+class NotFoundError(CriticError):
+    """NOT_FOUND: what the request names does not exist on the server."""
+
+    code = grpc.StatusCode.NOT_FOUND
+
+
+class AlreadyExistsError(CriticError):
+    """ALREADY_EXISTS: what the request would create exists already."""
+
+    code = grpc.StatusCode.ALREADY_EXISTS
+
+
+class FailedPreconditionError(CriticError):
+    """FAILED_PRECONDITION: the server is not in a state to do this; the message says what is missing."""
+
+    code = grpc.StatusCode.FAILED_PRECONDITION
+
+
+class AbortedError(CriticError):
+    """ABORTED: the operation was abandoned, e.g. by a concurrent one; it may succeed if tried again later."""
+
+    code = grpc.StatusCode.ABORTED
+
+
+class OutOfRangeError(CriticError):
+    """OUT_OF_RANGE: a value is past the end of what the server holds."""
+
+    code = grpc.StatusCode.OUT_OF_RANGE
+
+
+class UnimplementedError(CriticError):
+    """UNIMPLEMENTED: the server does not offer this RPC (an older or newer server than this client)."""
+
+    code = grpc.StatusCode.UNIMPLEMENTED
+
+
+class InternalError(CriticError):
+    """INTERNAL: the server failed on a valid request (a bug); the message is its description."""
+
+    code = grpc.StatusCode.INTERNAL
+
+
+class DataLossError(CriticError):
+    """DATA_LOSS: data was lost or corrupted on the way (e.g. a checkpoint upload)."""
+
+    code = grpc.StatusCode.DATA_LOSS
+
+
+# Every code but OK, which is never an error.
 _BY_CODE: dict[grpc.StatusCode, type[CriticError]] = {
     cls.code: cls
     for cls in (
+        CancelledError,
+        UnknownError,
         InvalidArgumentError,
-        ResourceExhaustedError,
         DeadlineExceededError,
-        UnauthenticatedError,
+        NotFoundError,
+        AlreadyExistsError,
         PermissionDeniedError,
+        ResourceExhaustedError,
+        FailedPreconditionError,
+        AbortedError,
+        OutOfRangeError,
+        UnimplementedError,
+        InternalError,
         UnavailableError,
+        DataLossError,
+        UnauthenticatedError,
     )
 }
 

@@ -1,11 +1,14 @@
 """`seeq-steer-proxy`: an openpi policy server that steers another one with the SeeQ critic.
 
-    seeq-steer-proxy --policy ws://HOST:PORT --critic HOST:PORT --port P [--num-candidates 8] [--decode-every 4]
+    seeq-steer-proxy --policy ws://HOST:PORT --critic HOST:PORT --action-space SPACE --port P \
+        [--num-candidates 8] [--decode-every 4]
 
 Robots connect with openpi-client's `WebsocketClientPolicy(host, P)` as if to the policy server itself. For
 each robot connection the proxy opens its own connection to the policy server, sends the robot the policy's
 metadata (plus a "seeq" entry), and answers each observation with the best of N chunks, adding `q_values`
 and `predicted_subtask`. Errors are reported as openpi does: the traceback in a text frame, then close 1011.
+The policy's action space must be stated (--action-space) and be the critic's, or convertible to it; else the
+proxy exits 2 before serving.
 `GET /healthz` answers 200 "OK".
 """
 
@@ -26,7 +29,7 @@ from . import __version__
 from .client import CriticClient, ModelInfo, RetryPolicy
 from .errors import CriticError, DeadlineExceededError, UnavailableError
 from .openpi import WebsocketPolicy, packb, unpackb
-from .steering import DEFAULT_CAMERA_ALIASES, SteeredPolicy
+from .steering import ACTION_SPACES, DEFAULT_CAMERA_ALIASES, SteeredPolicy, stated_action_space
 
 log = logging.getLogger("seeq_client.proxy")
 
@@ -90,6 +93,7 @@ class SteerProxy:
                 "model_version": self.info.model_version,
                 "demo": self.info.demo,
                 "embodiment": steered.embodiment,
+                "action_space": steered.action_space,
                 "num_candidates": steered.num_candidates,
                 "decode_every": steered.decode_every,
             }
@@ -183,6 +187,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--policy", required=True, help="the openpi policy server, ws://HOST:PORT")
     p.add_argument("--critic", required=True, help="the critic's gRPC address, HOST:PORT (https://HOST:PORT: TLS)")
+    p.add_argument(
+        "--action-space",
+        choices=list(ACTION_SPACES),
+        default=None,
+        help="REQUIRED: what the policy's actions are. eef_chunk_delta: chunk-wise EEF deltas (SPEC §3), the "
+        "critic's own, scored as they are; eef_absolute: absolute 14-D EEF poses, scored as their chunk-wise deltas "
+        "w.r.t. obs['state']; joint: joint positions (openpi's stock ALOHA policies), refused by a SeeQ critic, "
+        "since joint angles have no EEF deltas without the robot's kinematics. The critic reports the space it "
+        "scores; a policy whose space is neither it nor convertible to it is refused at start (exit 2)",
+    )
     p.add_argument("--port", type=int, default=8000, help="port to serve robots on (default 8000)")
     p.add_argument("--host", default="0.0.0.0", help="address to serve robots on (default 0.0.0.0)")
     p.add_argument("--num-candidates", type=int, default=8, help="N, chunks scored per step (default 8)")
@@ -205,7 +219,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--absolute-actions",
         action="store_true",
-        help="the policy's actions are absolute 14-D EEF poses: score their chunk-wise deltas w.r.t. obs['state']",
+        help="the older spelling of --action-space eef_absolute",
     )
     p.add_argument("--image-format", choices=["raw", "jpeg", "png"], default="raw", help="how images go to the critic")
     p.add_argument("--default-prompt", default=None, help="task for observations without a 'prompt'")
@@ -224,6 +238,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    try:
+        action_space = stated_action_space(args.action_space, args.absolute_actions)  # before waiting for the critic
+    except ValueError as exc:
+        print(f"seeq-steer-proxy: {exc}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
     root_certificates = open(args.critic_ca, "rb").read() if args.critic_ca else None
@@ -262,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             camera_map=_camera_map(args.camera),
             valid_steps=args.valid_steps,
             normalized=args.normalized,
-            absolute_actions=args.absolute_actions,
+            action_space=action_space,
             image_format=args.image_format,
             default_prompt=args.default_prompt,
         )
@@ -281,13 +300,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     log.info(
-        "steering %s with the critic at %s (%s, N=%d, decode every %d, embodiment %r)",
+        "steering %s with the critic at %s (%s, N=%d, decode every %d, embodiment %r, %s actions)",
         args.policy,
         args.critic,
         info.model_version,
         args.num_candidates,
         args.decode_every,
         embodiment,
+        action_space,
     )
     proxy.serve_forever()
     critic.close()

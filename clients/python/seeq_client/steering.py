@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .client import CriticClient, ModelInfo
+from .client import CriticClient, ModelInfo, default_embodiment
 
 log = logging.getLogger("seeq_client.steering")
 
@@ -79,6 +79,57 @@ def chunkwise_delta(actions: np.ndarray, state: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+# The action spaces a policy may state, in the words of the messages. The critic says which one it scores
+# (ModelInfo.action_space.kind); scoring actions of another space gives scores that are silently wrong.
+ACTION_SPACES: dict[str, str] = {
+    "eef_chunk_delta": "chunk-wise EEF deltas, SPEC §3",
+    "eef_absolute": "absolute EEF poses",
+    "joint": "joint positions",
+}
+# The conversions there are (from the policy's space to the critic's). Joint angles have none: their EEF
+# poses need the robot's kinematics, which neither the policy server nor the critic knows.
+_CONVERSIONS = {("eef_absolute", "eef_chunk_delta")}
+
+
+def stated_action_space(action_space: str | None, absolute_actions: bool = False) -> str:
+    """The policy's action space as stated: one of ACTION_SPACES, required. `absolute_actions` (the proxy's
+    --absolute-actions) is the older spelling of "eef_absolute", kept as it is published."""
+    if absolute_actions:
+        if action_space not in (None, "eef_absolute"):
+            raise ValueError(
+                f"absolute_actions (--absolute-actions) means action space 'eef_absolute', not {action_space!r}"
+            )
+        return "eef_absolute"
+    choices = ", ".join(f"{k!r} ({v})" for k, v in ACTION_SPACES.items())
+    if action_space is None:
+        raise ValueError(f"state the policy's action space (action_space=..., --action-space): one of {choices}")
+    if action_space not in ACTION_SPACES:
+        raise ValueError(f"action space {action_space!r} is not one of {choices}")
+    return action_space
+
+
+def check_action_space(action_space: str, critic_kind: str) -> None:
+    """Accepts the policy's action space when the critic scores it (passed through) or there is a conversion
+    to the one the critic scores; else a ValueError that says what to do."""
+    if not critic_kind:
+        raise ValueError(
+            "the critic does not report the action space it scores (a server older than GetModelInfo's "
+            "action_space): upgrade it, so that the policy's actions can be checked against it"
+        )
+    if action_space == critic_kind or (action_space, critic_kind) in _CONVERSIONS:
+        return
+    known = ACTION_SPACES.get(critic_kind)
+    critic = f"{critic_kind} actions ({known})" if known else f"{critic_kind!r} actions"
+    trained = f"a critic trained on {ACTION_SPACES[action_space]}"
+    fix = f"Use {trained}"
+    if critic_kind == "eef_chunk_delta":
+        fix = (
+            "Serve a policy that outputs EEF poses and pass action_space='eef_absolute' "
+            f"(seeq-steer-proxy --action-space eef_absolute), or use {trained}"
+        )
+    raise ValueError(f"the policy's actions are {ACTION_SPACES[action_space]}; this critic scores {critic}. {fix}.")
+
+
 class SteeredPolicy:
     """Wraps a policy with best-of-N steering by the critic.
 
@@ -95,6 +146,12 @@ class SteeredPolicy:
     camera name -> HxWx3 or 3xHxW uint8. Cameras are renamed by `camera_map` (default: openpi's ALOHA names
     to the critic's) and cameras the critic does not know are left out. Chunks longer than the critic's
     horizon are scored on their leading steps.
+
+    `action_space` is required: what the policy's actions are (one of ACTION_SPACES). "eef_chunk_delta" is the
+    critic's own and passes through; "eef_absolute" is scored as chunk-wise deltas w.r.t. `obs["state"]` (the
+    robot still gets the absolute chunk; `absolute_actions=True` is the older spelling); anything the critic
+    cannot score, e.g. openpi's stock ALOHA policies' "joint" actions, is refused here. `embodiment` defaults
+    to the critic's only one.
     """
 
     def __init__(
@@ -102,6 +159,7 @@ class SteeredPolicy:
         policy: Any,
         critic: CriticClient,
         *,
+        action_space: str | None = None,
         embodiment: str = "",
         num_candidates: int = 8,
         decode_every: int = 4,
@@ -125,8 +183,14 @@ class SteeredPolicy:
         self.info = model_info or critic.model_info()
         if num_candidates > self.info.max_candidates:
             raise ValueError(f"num_candidates {num_candidates} exceeds the critic's limit {self.info.max_candidates}")
+        self.action_space = stated_action_space(action_space, absolute_actions)
+        check_action_space(self.action_space, self.info.action_space.kind)
+        # The one conversion there is: absolute EEF poses to the critic's chunk-wise deltas.
+        self._to_chunk_delta = self.action_space != self.info.action_space.kind
         if embodiment and self.info.embodiments and embodiment not in self.info.embodiments:
             raise ValueError(f"embodiment {embodiment!r} is not one of the critic's {list(self.info.embodiments)}")
+        if not embodiment and not normalized:
+            embodiment = default_embodiment(self.info.embodiments)
         self.embodiment = embodiment
         self.num_candidates = num_candidates
         self.decode_every = decode_every
@@ -134,7 +198,6 @@ class SteeredPolicy:
         self.camera_map = dict(DEFAULT_CAMERA_ALIASES if camera_map is None else camera_map)
         self.valid_steps = valid_steps
         self.normalized = normalized
-        self.absolute_actions = absolute_actions
         self.image_format = image_format
         self.robot_id = robot_id
         self.default_prompt = default_prompt
@@ -162,9 +225,9 @@ class SteeredPolicy:
             )
         steps = min(actions.shape[1], self.info.action_horizon)
         scored = actions[:, :steps].astype(np.float32)
-        if self.absolute_actions:
+        if self._to_chunk_delta:
             if "state" not in obs:
-                raise ValueError("absolute_actions needs the observation's 'state'")
+                raise ValueError("action space eef_absolute needs the observation's 'state' (the robot's EEF pose)")
             scored = chunkwise_delta(scored, obs["state"])
         # An empty decoded subtask cannot be sent back (the critic refuses an empty one): decode again.
         decode = not self._subtask or self._since_decode >= self.decode_every or task != self._subtask_task

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import json
+import shutil
 import subprocess
 import threading
 import time
@@ -10,7 +12,7 @@ import time
 import numpy as np
 import pytest
 from PIL import Image
-from seeq_server import SeeqServer, free_port
+from seeq_server import CHECKPOINT, SeeqServer, free_port
 
 from seeq_client import (
     CriticClient,
@@ -31,6 +33,25 @@ def test_model_info_describes_the_fixture(critic: CriticClient) -> None:
     assert (info.action_dim, info.action_horizon, info.image_size, info.max_candidates) == (14, 8, 56, 64)
     assert info.embodiments == ("aloha_eef", "galaxea_r1")
     assert info.model_version == "checkpoint" and not info.demo
+    assert info.action_space.kind == "eef_chunk_delta"
+    arm = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+    assert info.action_space.dimension_names == tuple(f"{side}_{d}" for side in ("left", "right") for d in arm)
+
+
+def test_without_an_embodiment_score_uses_the_critics_only_one_or_names_the_choices(critic, fx, tmp_path) -> None:
+    name = "a_all_cams_given"
+    case = fx.cases[name]
+    args = (fx.images(name), fx.candidates(name), case["task"])
+    with pytest.raises(ValueError, match=r"several, \['aloha_eef', 'galaxea_r1'\]"):
+        critic.score(*args, subtask=case["subtask"])
+    # The same checkpoint with one embodiment's statistics only.
+    single = tmp_path / "checkpoint"
+    shutil.copytree(CHECKPOINT, single)
+    stats = json.loads((single / "norm_stats.json").read_text())
+    (single / "norm_stats.json").write_text(json.dumps({"aloha_eef": stats["aloha_eef"]}))
+    with SeeqServer(checkpoint=single) as s, CriticClient(s.target) as c:
+        got = c.score(*args, subtask=case["subtask"], valid_steps=case["valid_steps"])
+    np.testing.assert_allclose(got.q_values, fx.q_values(name), atol=1e-4)
 
 
 def test_scores_match_the_parity_fixture_for_every_case(critic: CriticClient, fx) -> None:

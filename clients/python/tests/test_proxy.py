@@ -19,9 +19,10 @@ from fake_policy import PolicyServer, RandomPolicy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from seeq_server import free_port
 
-from seeq_client import CriticClient
+from seeq_client import CriticClient, chunkwise_delta
 
 EMBODIMENT = "aloha_eef"
+DELTA = "eef_chunk_delta"  # RandomPolicy's small random actions stand for chunk-wise deltas
 
 
 def proxy_exe() -> str:
@@ -31,8 +32,10 @@ def proxy_exe() -> str:
 
 
 @contextlib.contextmanager
-def steer_proxy(policy_uri: str, critic: str, tmp_path: pathlib.Path, *extra: str):
+def steer_proxy(policy_uri: str, critic: str, tmp_path: pathlib.Path, *extra: str, action_space: str | None = DELTA):
     """Runs the installed console script on a free loopback port until /healthz answers."""
+    if action_space is not None:
+        extra = ("--action-space", action_space, *extra)
     for _ in range(5):
         port = free_port()
         log = tmp_path / f"proxy-{port}.log"
@@ -87,6 +90,7 @@ def test_healthz_and_metadata(server, policy_server, tmp_path) -> None:
         assert meta["policy"] == "random" and meta["action_horizon"] == 8  # the policy server's own metadata
         seeq = meta["seeq"]
         assert (seeq["num_candidates"], seeq["decode_every"], seeq["embodiment"]) == (3, 4, EMBODIMENT)
+        assert seeq["action_space"] == DELTA
         assert seeq["model_version"] == "checkpoint"
 
 
@@ -203,12 +207,51 @@ def test_an_unreachable_policy_server_closes_the_robots_connection(server, tmp_p
 def test_bad_options_exit_non_zero_with_a_message(server, policy_server) -> None:
     run = lambda *a: subprocess.run([proxy_exe(), "--policy", policy_server.uri, "--critic", server.target,  # noqa
                                      "--port", str(free_port()), *a], capture_output=True, text=True, timeout=60)
-    r = run("--embodiment", "spot")
+    r = run("--action-space", DELTA, "--embodiment", "spot")
     assert r.returncode == 2 and "not one of the critic's" in r.stderr
-    r = run()  # the fixture has two embodiments: the flag is required
+    r = run("--action-space", DELTA)  # the fixture has two embodiments: the flag is required
     assert r.returncode == 2 and "pass --embodiment" in r.stderr
-    r = run("--embodiment", EMBODIMENT, "--num-candidates", "65")
+    r = run("--action-space", DELTA, "--embodiment", EMBODIMENT, "--num-candidates", "65")
     assert r.returncode == 2 and "exceeds the critic's limit" in r.stderr
+
+
+def test_an_action_space_the_critic_cannot_score_exits_2_before_serving(server, policy_server) -> None:
+    def run(*a: str) -> subprocess.CompletedProcess:
+        argv = [proxy_exe(), "--policy", policy_server.uri, "--critic", server.target, "--port", str(free_port())]
+        return subprocess.run([*argv, "--embodiment", EMBODIMENT, *a], capture_output=True, text=True, timeout=60)
+
+    r = run("--action-space", "joint")
+    assert r.returncode == 2, r.stderr
+    assert (
+        "seeq-steer-proxy: the policy's actions are joint positions; this critic scores eef_chunk_delta actions "
+        "(chunk-wise EEF deltas, SPEC §3). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' "
+        "(seeq-steer-proxy --action-space eef_absolute), or use a critic trained on joint positions."
+    ) in r.stderr
+    r = run()
+    assert r.returncode == 2 and "state the policy's action space" in r.stderr
+    assert "'joint' (joint positions)" in r.stderr
+    r = run("--action-space", "joints")
+    assert r.returncode == 2 and "invalid choice: 'joints'" in r.stderr and "eef_absolute" in r.stderr
+    r = run("--action-space", "joint", "--absolute-actions")
+    assert r.returncode == 2 and "means action space 'eef_absolute', not 'joint'" in r.stderr
+    assert "--action-space" in subprocess.run([proxy_exe(), "--help"], capture_output=True, text=True).stdout
+
+
+@pytest.mark.parametrize("spelling", [("--action-space", "eef_absolute"), ("--absolute-actions",)], ids=" ".join)
+def test_absolute_eef_actions_are_scored_as_chunk_deltas(server, policy_server, fx, tmp_path, spelling) -> None:
+    name = "c_decode"
+    obs = {**robot_obs(fx, name), "state": np.linspace(-0.5, 0.5, 14).astype(np.float32)}
+    with steer_proxy(policy_server.uri, server.target, tmp_path, "--num-candidates", "3", *spelling,
+                     action_space=None) as proxy:
+        robot = WebsocketClientPolicy("127.0.0.1", proxy.port)
+        assert robot.get_server_metadata()["seeq"]["action_space"] == "eef_absolute"
+        reply = robot.infer(obs)
+    chunks = np.stack(policy_server.policy.returned[:3])
+    with CriticClient(server.target) as critic:
+        direct = critic.score(fx.images(name), chunkwise_delta(chunks, obs["state"]), fx.cases[name]["task"],
+                              subtask=reply["predicted_subtask"], embodiment=EMBODIMENT)
+    np.testing.assert_allclose(reply["q_values"], direct.q_values, atol=1e-5)
+    np.testing.assert_array_equal(reply["actions"], chunks[direct.best_index])  # the absolute chunk, as it came
 
 
 def test_steered_policy_wraps_openpis_own_websocket_client(server, policy_server, fx) -> None:
@@ -216,7 +259,7 @@ def test_steered_policy_wraps_openpis_own_websocket_client(server, policy_server
 
     with CriticClient(server.target) as critic:
         policy = WebsocketClientPolicy("127.0.0.1", policy_server.port)
-        steered = SteeredPolicy(policy, critic, num_candidates=3, embodiment=EMBODIMENT)
+        steered = SteeredPolicy(policy, critic, action_space=DELTA, num_candidates=3, embodiment=EMBODIMENT)
         assert steered.get_server_metadata()["policy"] == "random"
         replies = [steered.infer(robot_obs(fx)) for _ in range(5)]
     assert policy_server.policy.calls == 15

@@ -8,7 +8,16 @@ from concurrent import futures
 import grpc
 import pytest
 
-from seeq_client import CriticClient, CriticError, ResourceExhaustedError, RetryPolicy, UnavailableError, pb
+import seeq_client
+from seeq_client import (
+    CriticClient,
+    CriticError,
+    InternalError,
+    ResourceExhaustedError,
+    RetryPolicy,
+    UnavailableError,
+    pb,
+)
 from seeq_client._proto import critic_pb2_grpc as pb_grpc
 
 
@@ -89,7 +98,19 @@ def test_other_codes_are_not_retried(flaky, code) -> None:
     if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
         assert isinstance(e.value, ResourceExhaustedError)
     if code == grpc.StatusCode.INTERNAL:
-        assert type(e.value) is CriticError
+        assert isinstance(e.value, InternalError)
+
+
+@pytest.mark.parametrize("code", [c for c in grpc.StatusCode if c != grpc.StatusCode.OK], ids=lambda c: c.name)
+def test_every_status_code_raises_its_own_exported_subclass(flaky, code) -> None:
+    _, target = flaky([code])
+    with CriticClient(target, retries=0) as c:
+        with pytest.raises(CriticError) as e:
+            c.model_info()
+    cls = type(e.value)
+    assert cls is not CriticError and cls.code == code and e.value.code == code
+    assert e.value.message == f"scripted {code.name} #1" and str(e.value) == f"{code.name}: scripted {code.name} #1"
+    assert getattr(seeq_client, cls.__name__) is cls and cls.__name__ in seeq_client.__all__
 
 
 def test_the_deadline_covers_all_tries(flaky) -> None:

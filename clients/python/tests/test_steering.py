@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from fake_policy import RandomPolicy
 
-from seeq_client import CriticClient, ModelInfo, ScoreResult, SteeredPolicy, chunkwise_delta
+from seeq_client import ActionSpace, CriticClient, ModelInfo, ScoreResult, SteeredPolicy, chunkwise_delta
 from seeq_client.steering import _euler_xyz_to_matrix, to_hwc_uint8
 
 INFO = ModelInfo(
@@ -19,7 +21,9 @@ INFO = ModelInfo(
     demo=False,
     image_size=56,
     max_subtask_tokens=16,
+    action_space=ActionSpace("eef_chunk_delta", ("left_x", "...", "right_gripper")),
 )
+DELTA = "eef_chunk_delta"  # RandomPolicy's small random actions stand for chunk-wise deltas
 
 
 class ScriptedCritic:
@@ -27,12 +31,13 @@ class ScriptedCritic:
 
     target = "scripted"
 
-    def __init__(self) -> None:
+    def __init__(self, info: ModelInfo = INFO) -> None:
+        self.info = info
         self.calls: list[dict] = []
         self.decodes = 0
 
     def model_info(self) -> ModelInfo:
-        return INFO
+        return self.info
 
     def score(self, images, candidates, task, **kw) -> ScoreResult:
         candidates = np.asarray(candidates)
@@ -53,7 +58,7 @@ def obs(prompt: str = "fold the towel", **extra) -> dict:
 
 def test_best_of_n_returns_the_highest_scoring_chunk_and_its_reply() -> None:
     policy, critic = RandomPolicy(), ScriptedCritic()
-    steered = SteeredPolicy(policy, critic, num_candidates=5, embodiment="aloha_eef")
+    steered = SteeredPolicy(policy, critic, action_space=DELTA, num_candidates=5, embodiment="aloha_eef")
     reply = steered.infer(obs())
     assert policy.calls == 5
     chunks = np.stack(policy.returned)
@@ -70,7 +75,7 @@ def test_best_of_n_returns_the_highest_scoring_chunk_and_its_reply() -> None:
 @pytest.mark.parametrize("every,decoding_calls", [(4, [0, 4, 8]), (1, list(range(10))), (3, [0, 3, 6, 9])])
 def test_the_subtask_is_decoded_every_k_calls_and_reused_in_between(every, decoding_calls) -> None:
     critic = ScriptedCritic()
-    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=2, decode_every=every)
+    steered = SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=2, decode_every=every)
     replies = [steered.infer(obs()) for _ in range(10)]
     sent = [c["subtask"] for c in critic.calls]
     assert [i for i, s in enumerate(sent) if s is None] == decoding_calls
@@ -89,7 +94,7 @@ def test_an_empty_decoded_subtask_is_never_sent_back() -> None:
             return ScoreResult(r.q_values, r.best_index, "", r.subtask_decoded, r.model_version)
 
     critic = Mute()
-    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=2)
+    steered = SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=2)
     for _ in range(3):
         assert steered.infer(obs())["predicted_subtask"] == ""
     assert [c["subtask"] for c in critic.calls] == [None, None, None]
@@ -97,7 +102,7 @@ def test_an_empty_decoded_subtask_is_never_sent_back() -> None:
 
 def test_a_new_prompt_or_reset_decodes_at_once() -> None:
     critic = ScriptedCritic()
-    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=2)
+    steered = SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=2)
     steered.infer(obs("a"))
     steered.infer(obs("a"))
     steered.infer(obs("b"))
@@ -108,13 +113,13 @@ def test_a_new_prompt_or_reset_decodes_at_once() -> None:
 
 
 def test_the_default_cadence_is_four() -> None:
-    steered = SteeredPolicy(RandomPolicy(), ScriptedCritic())
+    steered = SteeredPolicy(RandomPolicy(), ScriptedCritic(), action_space=DELTA)
     assert (steered.decode_every, steered.num_candidates) == (4, 8)
 
 
 def test_one_batched_call_with_batch_key() -> None:
     policy = RandomPolicy()
-    steered = SteeredPolicy(policy, ScriptedCritic(), num_candidates=6, batch_key="num_samples")
+    steered = SteeredPolicy(policy, ScriptedCritic(), action_space=DELTA, num_candidates=6, batch_key="num_samples")
     reply = steered.infer(obs())
     assert policy.calls == 1 and policy.observations[0]["num_samples"] == 6
     batch = policy.returned[0]
@@ -131,13 +136,13 @@ def test_a_policy_that_returns_a_batch_by_itself_is_called_once() -> None:
             Batched.calls += 1
             return {"actions": np.random.default_rng(0).normal(size=(3, 8, 14)).astype(np.float32)}
 
-    reply = SteeredPolicy(Batched(), ScriptedCritic(), num_candidates=8).infer(obs())
+    reply = SteeredPolicy(Batched(), ScriptedCritic(), action_space=DELTA, num_candidates=8).infer(obs())
     assert Batched.calls == 1 and reply["q_values"].shape == (3,) and reply["actions"].shape == (8, 14)
 
 
 def test_chunks_longer_than_the_critics_horizon_are_scored_on_their_leading_steps() -> None:
     critic = ScriptedCritic()
-    steered = SteeredPolicy(RandomPolicy(horizon=10), critic, num_candidates=2, valid_steps=9)
+    steered = SteeredPolicy(RandomPolicy(horizon=10), critic, action_space=DELTA, num_candidates=2, valid_steps=9)
     reply = steered.infer(obs())
     assert critic.calls[0]["candidates"].shape == (2, 8, 14)
     assert critic.calls[0]["valid_steps"] == 8
@@ -146,23 +151,24 @@ def test_chunks_longer_than_the_critics_horizon_are_scored_on_their_leading_step
 
 def test_wrong_action_width_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="7 values per step; the critic expects 14"):
-        SteeredPolicy(RandomPolicy(dim=7), ScriptedCritic(), num_candidates=2).infer(obs())
+        SteeredPolicy(RandomPolicy(dim=7), ScriptedCritic(), action_space=DELTA, num_candidates=2).infer(obs())
 
 
 def test_options_are_checked_against_the_critic() -> None:
     with pytest.raises(ValueError, match="exceeds the critic's limit 64"):
-        SteeredPolicy(RandomPolicy(), ScriptedCritic(), num_candidates=65)
+        SteeredPolicy(RandomPolicy(), ScriptedCritic(), action_space=DELTA, num_candidates=65)
     with pytest.raises(ValueError, match="not one of the critic's"):
-        SteeredPolicy(RandomPolicy(), ScriptedCritic(), embodiment="spot")
+        SteeredPolicy(RandomPolicy(), ScriptedCritic(), action_space=DELTA, embodiment="spot")
     with pytest.raises(ValueError, match="decode_every"):
-        SteeredPolicy(RandomPolicy(), ScriptedCritic(), decode_every=0)
+        SteeredPolicy(RandomPolicy(), ScriptedCritic(), action_space=DELTA, decode_every=0)
     with pytest.raises(ValueError, match="no 'prompt'"):
-        SteeredPolicy(RandomPolicy(), ScriptedCritic()).infer({"image": {}})
+        SteeredPolicy(RandomPolicy(), ScriptedCritic(), action_space=DELTA).infer({"image": {}})
 
 
 def test_openpi_images_map_onto_the_critics_cameras() -> None:
     critic = ScriptedCritic()
-    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=1, camera_map={"wrist": "left_wrist_0_rgb"})
+    camera_map = {"wrist": "left_wrist_0_rgb"}
+    steered = SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=1, camera_map=camera_map)
     rng = np.random.default_rng(0)
     hwc = rng.integers(0, 256, (56, 56, 3), dtype=np.uint8)
     o = {
@@ -185,7 +191,7 @@ def test_the_default_camera_map_knows_alohas_names() -> None:
     critic = ScriptedCritic()
     image = np.zeros((3, 224, 224), np.uint8)
     o = {"images": {"cam_high": image, "cam_left_wrist": image, "cam_right_wrist": image}, "prompt": "x"}
-    SteeredPolicy(RandomPolicy(), critic, num_candidates=1).infer(o)
+    SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=1).infer(o)
     assert set(critic.calls[0]["images"]) == {"base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"}
     assert critic.calls[0]["images"]["base_0_rgb"].shape == (224, 224, 3)
 
@@ -220,15 +226,82 @@ def test_chunkwise_delta_follows_spec_section_3() -> None:
     assert chunkwise_delta(a, s)[0, 0, 5] == pytest.approx(0.2, abs=1e-6)
 
 
-def test_absolute_actions_are_scored_as_deltas_but_returned_as_they_came() -> None:
+@pytest.mark.parametrize("spelling", [{"action_space": "eef_absolute"}, {"absolute_actions": True}])
+def test_absolute_actions_are_scored_as_deltas_but_returned_as_they_came(spelling) -> None:
     critic = ScriptedCritic()
-    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=2, absolute_actions=True)
+    steered = SteeredPolicy(RandomPolicy(), critic, num_candidates=2, **spelling)
+    assert steered.action_space == "eef_absolute"
     o = obs()
     o["state"] = np.full(14, 0.1, np.float32)
     reply = steered.infer(o)
     policy_chunks = np.stack(steered.policy.returned)
     np.testing.assert_allclose(critic.calls[0]["candidates"], chunkwise_delta(policy_chunks, o["state"]), atol=1e-6)
     assert any(np.array_equal(reply["actions"], c) for c in policy_chunks)
+    with pytest.raises(ValueError, match="eef_absolute needs the observation's 'state'"):
+        steered.infer({k: v for k, v in o.items() if k != "state"})
+
+
+def test_chunk_deltas_pass_through_as_they_are() -> None:
+    critic, policy = ScriptedCritic(), RandomPolicy()
+    o = obs()
+    o["state"] = np.full(14, 0.1, np.float32)  # not used: the actions are deltas already
+    SteeredPolicy(policy, critic, action_space=DELTA, num_candidates=2).infer(o)
+    np.testing.assert_array_equal(critic.calls[0]["candidates"], np.stack(policy.returned))
+
+
+def with_kind(kind: str) -> ModelInfo:
+    return dataclasses.replace(INFO, action_space=ActionSpace(kind, INFO.action_space.dimension_names))
+
+
+REFUSED = [
+    # (the policy's stated action space, the critic's kind, what the message must say)
+    ({"action_space": "joint"}, "eef_chunk_delta",
+     "the policy's actions are joint positions; this critic scores eef_chunk_delta actions (chunk-wise EEF deltas, "
+     "SPEC §3). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' (seeq-steer-proxy "
+     "--action-space eef_absolute), or use a critic trained on joint positions."),
+    ({}, "eef_chunk_delta", "state the policy's action space (action_space=..., --action-space): one of "
+     "'eef_chunk_delta' (chunk-wise EEF deltas, SPEC §3), 'eef_absolute' (absolute EEF poses), 'joint' (joint "
+     "positions)"),
+    ({"action_space": "joints"}, "eef_chunk_delta", "action space 'joints' is not one of 'eef_chunk_delta' ("),
+    ({"action_space": "joint", "absolute_actions": True}, "eef_chunk_delta",
+     "absolute_actions (--absolute-actions) means action space 'eef_absolute', not 'joint'"),
+    ({"action_space": DELTA}, "", "the critic does not report the action space it scores"),
+    ({"action_space": "eef_absolute"}, "", "the critic does not report the action space it scores"),
+    ({"action_space": "eef_absolute"}, "joint",
+     "the policy's actions are absolute EEF poses; this critic scores joint actions (joint positions). Use a critic "
+     "trained on absolute EEF poses."),
+    ({"action_space": DELTA}, "ee_velocity", "this critic scores 'ee_velocity' actions. Use a critic trained on"),
+]
+
+
+@pytest.mark.parametrize("stated,kind,message", REFUSED, ids=[f"{s}-{k}" for s, k, _ in REFUSED])
+def test_action_spaces_the_critic_cannot_score_are_refused_at_construction(stated, kind, message) -> None:
+    critic = ScriptedCritic(with_kind(kind))
+    with pytest.raises(ValueError) as e:
+        SteeredPolicy(RandomPolicy(), critic, **stated)
+    assert message in str(e.value)
+    assert not critic.calls
+
+
+def test_a_critic_of_another_action_space_gets_its_own_space_unconverted() -> None:
+    critic = ScriptedCritic(with_kind("joint"))
+    policy = RandomPolicy()
+    SteeredPolicy(policy, critic, action_space="joint", num_candidates=2).infer(obs())
+    np.testing.assert_array_equal(critic.calls[0]["candidates"], np.stack(policy.returned))
+
+
+def test_the_embodiment_defaults_to_the_critics_only_one() -> None:
+    critic = ScriptedCritic()
+    steered = SteeredPolicy(RandomPolicy(), critic, action_space=DELTA, num_candidates=2)
+    steered.infer(obs())
+    assert steered.embodiment == "aloha_eef" and critic.calls[0]["embodiment"] == "aloha_eef"
+    several = ScriptedCritic(dataclasses.replace(INFO, embodiments=("aloha_eef", "galaxea_r1")))
+    with pytest.raises(ValueError, match=r"several, \['aloha_eef', 'galaxea_r1'\]; name one with embodiment="):
+        SteeredPolicy(RandomPolicy(), several, action_space=DELTA)
+    named = SteeredPolicy(RandomPolicy(), several, action_space=DELTA, embodiment="galaxea_r1")
+    assert named.embodiment == "galaxea_r1"
+    # Normalized actions need no embodiment's statistics.
+    assert SteeredPolicy(RandomPolicy(), several, action_space=DELTA, normalized=True).embodiment == ""
 
 
 def test_steering_with_the_real_critic(server, fx) -> None:
@@ -236,7 +309,7 @@ def test_steering_with_the_real_critic(server, fx) -> None:
     case = fx.cases[name]
     policy = RandomPolicy()
     with CriticClient(server.target) as critic:
-        steered = SteeredPolicy(policy, critic, num_candidates=4, embodiment=case["embodiment"])
+        steered = SteeredPolicy(policy, critic, action_space=DELTA, num_candidates=4, embodiment=case["embodiment"])
         o = {"image": fx.images(name), "prompt": case["task"]}
         first = steered.infer(o)
         second = steered.infer(o)

@@ -1,6 +1,7 @@
 //! `CriticClient`: the generated tonic client behind deadlines, retries on UNAVAILABLE, TLS and tokens.
 
 use std::future::Future;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use tokio::time::Instant;
@@ -114,6 +115,8 @@ pub struct CriticClient {
     timeout: Option<Duration>,
     retry: RetryPolicy,
     url: String,
+    /// The last ModelInfo, shared by clones: `score` asks for it once, for the default embodiment.
+    info: Arc<Mutex<Option<Arc<ModelInfo>>>>,
 }
 
 impl std::fmt::Debug for CriticClient {
@@ -164,6 +167,7 @@ impl CriticClient {
             timeout: options.timeout,
             retry: options.retry,
             url,
+            info: Arc::default(),
         })
     }
 
@@ -186,9 +190,19 @@ impl CriticClient {
         self.inner.clone()
     }
 
-    /// Describes the model being served.
+    /// Describes the model being served (and remembers it, for `score`'s default embodiment).
     pub async fn model_info(&self) -> Result<ModelInfo, ClientError> {
-        Ok(self.get_model_info_raw(pb::GetModelInfoRequest {}).await?.into())
+        let info: ModelInfo = self.get_model_info_raw(pb::GetModelInfoRequest {}).await?.into();
+        *self.info.lock().unwrap() = Some(Arc::new(info.clone()));
+        Ok(info)
+    }
+
+    /// The remembered ModelInfo, asked for on first use.
+    async fn cached_model_info(&self) -> Result<Arc<ModelInfo>, ClientError> {
+        if let Some(info) = self.info.lock().unwrap().clone() {
+            return Ok(info);
+        }
+        Ok(Arc::new(self.model_info().await?))
     }
 
     /// Decodes the robot's active subtask.
@@ -197,15 +211,21 @@ impl CriticClient {
         Ok(self.decode_subtask_raw(request).await?.into())
     }
 
-    /// Scores the candidates; decodes the subtask first when `options.subtask` is None.
+    /// Scores the candidates; decodes the subtask first when `options.subtask` is None. An observation
+    /// without an embodiment gets the critic's only one unless the actions are normalized (an
+    /// `InvalidInput` naming them when the critic has several).
     pub async fn score(
         &self,
         observation: &Observation,
         candidates: &Candidates,
         options: &ScoreOptions,
     ) -> Result<ScoreResult, ClientError> {
+        let mut observation = observation.to_proto();
+        if observation.embodiment.is_empty() && !options.normalized {
+            observation.embodiment = default_embodiment(&self.cached_model_info().await?.embodiments)?;
+        }
         let request = pb::ScoreCandidatesRequest {
-            observation: Some(observation.to_proto()),
+            observation: Some(observation),
             subtask: options.subtask.clone(),
             candidates: Some(candidates.to_proto()),
             valid_steps: options.valid_steps,
@@ -292,9 +312,33 @@ impl CriticClient {
     }
 }
 
+/// The embodiment for an observation that names none: the critic's only one ("" when it has none, for the
+/// server to refuse); with several, an error naming them, since each has its own normalization.
+fn default_embodiment(embodiments: &[String]) -> Result<String, ClientError> {
+    match embodiments {
+        [] => Ok(String::new()),
+        [only] => Ok(only.clone()),
+        several => Err(ClientError::InvalidInput(format!(
+            "embodiment: the critic has several, {several:?}; name one with Observation::embodiment"
+        ))),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_embodiment_is_the_only_one_or_an_error_naming_the_choices() {
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(default_embodiment(&names(&["bimanual_eef"])).unwrap(), "bimanual_eef");
+        assert_eq!(default_embodiment(&[]).unwrap(), "");
+        let err = default_embodiment(&names(&["aloha_eef", "galaxea_r1"])).unwrap_err();
+        assert!(
+            matches!(&err, ClientError::InvalidInput(m) if m.contains(r#"several, ["aloha_eef", "galaxea_r1"]"#)),
+            "{err:?}"
+        );
+    }
 
     #[test]
     fn backoff_grows_to_its_cap_with_bounded_jitter() {

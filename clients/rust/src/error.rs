@@ -108,4 +108,14 @@ mod tests {
         );
         assert_eq!(ClientError::Config("x".into()).code(), None);
     }
+
+    #[test]
+    fn no_status_code_is_lost() {
+        // Codes without a variant of their own (OUT_OF_RANGE, INTERNAL, ...) keep theirs in `Other`.
+        for n in 1..=16 {
+            let code = Code::from_i32(n);
+            let got = ClientError::from(Status::new(code, "m"));
+            assert_eq!((got.code(), got.message()), (Some(code), "m"), "{code:?}");
+        }
+    }
 }

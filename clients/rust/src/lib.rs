@@ -25,7 +25,9 @@ mod types;
 
 pub use client::{ClientOptions, CriticClient, RetryPolicy, TlsOptions};
 pub use error::ClientError;
-pub use types::{CameraImage, Candidates, DecodeResult, ImageData, ModelInfo, Observation, ScoreOptions, ScoreResult};
+pub use types::{
+    ActionSpace, CameraImage, Candidates, DecodeResult, ImageData, ModelInfo, Observation, ScoreOptions, ScoreResult,
+};
 
 /// The generated code.
 pub mod proto {

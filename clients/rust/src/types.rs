@@ -94,7 +94,8 @@ fn rgb_image(camera: &str, height: u32, width: u32, rgb8: &[u8]) -> Result<image
 pub struct Observation {
     /// The task instruction, e.g. "fold the towel".
     pub task: String,
-    /// Embodiment name (selects the normalization statistics); needed unless the actions are normalized.
+    /// Embodiment name (selects the normalization statistics). Empty: the critic's only one (an error when
+    /// it has several) unless the actions are normalized, which need none.
     pub embodiment: String,
     /// Identifies the robot in the server's logs.
     pub robot_id: String,
@@ -273,6 +274,17 @@ impl From<pb::DecodeSubtaskResponse> for DecodeResult {
     }
 }
 
+/// What the values of one action step mean. Scores of actions in another space are silently wrong: state
+/// your policy's space and convert to this one, or refuse, before scoring.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ActionSpace {
+    /// "eef_chunk_delta" for SeeQ: end-effector poses as chunk-wise deltas w.r.t. the current state (SPEC §3);
+    /// empty from a server too old to say.
+    pub kind: String,
+    /// One name per value of a step, e.g. "left_x", ..., "right_gripper".
+    pub dimension_names: Vec<String>,
+}
+
 /// What the server hosts, to shape requests with.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ModelInfo {
@@ -285,6 +297,7 @@ pub struct ModelInfo {
     pub demo: bool,
     pub image_size: u32,
     pub max_subtask_tokens: usize,
+    pub action_space: ActionSpace,
 }
 
 impl From<pb::GetModelInfoResponse> for ModelInfo {
@@ -299,6 +312,10 @@ impl From<pb::GetModelInfoResponse> for ModelInfo {
             demo: r.demo,
             image_size: r.image_size,
             max_subtask_tokens: r.max_subtask_tokens as usize,
+            action_space: r
+                .action_space
+                .map(|a| ActionSpace { kind: a.kind, dimension_names: a.dimension_names })
+                .unwrap_or_default(),
         }
     }
 }

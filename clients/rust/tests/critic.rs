@@ -5,7 +5,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{assert_close, free_port, from_json, golden_score_request, goldens, to_json, Server};
+use common::{assert_close, fixture_checkpoint, free_port, from_json, golden_score_request, goldens, to_json, Server};
 use seeq_client::proto::v1 as pb;
 use seeq_client::{
     CameraImage, Candidates, ClientError, ClientOptions, CriticClient, Observation, RetryPolicy, ScoreOptions,
@@ -76,6 +76,9 @@ async fn the_ergonomic_layer_gives_the_golden_answers() {
     assert_eq!((info.action_dim, info.action_horizon, info.max_candidates, info.image_size), (14, 8, 64, 56));
     assert_eq!(info.embodiments, ["aloha_eef", "galaxea_r1"]);
     assert!(!info.demo);
+    assert_eq!(info.action_space.kind, "eef_chunk_delta");
+    let names = &info.action_space.dimension_names;
+    assert_eq!((names.len(), names[0].as_str(), names[13].as_str()), (14, "left_x", "right_gripper"));
     for g in goldens() {
         match g.rpc.as_str() {
             "ScoreCandidates" => {
@@ -108,6 +111,37 @@ async fn the_ergonomic_layer_gives_the_golden_answers() {
             _ => {}
         }
     }
+}
+
+#[tokio::test]
+async fn without_an_embodiment_score_uses_the_critics_only_one_or_names_the_choices() {
+    let (obs, candidates, options) = ergonomic(&golden_score_request());
+    assert!(!options.normalized && !obs.embodiment.is_empty());
+    let unnamed = Observation { embodiment: String::new(), ..obs.clone() };
+    let server = Server::start(&[], &[]).await;
+    let err = client(&server).await.score(&unnamed, &candidates, &options).await.unwrap_err();
+    assert!(
+        matches!(&err, ClientError::InvalidInput(m) if m.contains(r#"several, ["aloha_eef", "galaxea_r1"]"#)),
+        "{err:?}"
+    );
+    // The fixture with the golden request's embodiment's statistics only.
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(fixture_checkpoint()).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
+    }
+    let stats_path = dir.path().join("norm_stats.json");
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats_path).unwrap()).unwrap();
+    let only = serde_json::json!({ obs.embodiment.as_str(): stats[obs.embodiment.as_str()] });
+    std::fs::write(&stats_path, only.to_string()).unwrap();
+    let single = Server::start_checkpoint(dir.path(), &[], &[]).await;
+    let critic = client(&single).await;
+    let named = critic.score(&obs, &candidates, &options).await.unwrap();
+    let defaulted = critic.score(&unnamed, &candidates, &options).await.unwrap();
+    assert_eq!(defaulted.q_values, named.q_values);
+    // Asked once, also by clones.
+    critic.with_timeout(Some(Duration::from_secs(20))).score(&unnamed, &candidates, &options).await.unwrap();
+    assert_eq!(single.metric("seeq_requests_total", &["rpc=\"GetModelInfo\""]), 1.0);
 }
 
 #[cfg(feature = "jpeg")]

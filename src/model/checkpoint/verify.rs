@@ -47,7 +47,8 @@ pub fn safetensors_shapes(path: &Path, max_header_bytes: u64) -> Result<BTreeMap
         end = end.max(info.data_offsets[1]);
         shapes.insert(tensor, info.shape);
     }
-    let need = 8 + n + end;
+    // Offsets are the file's word: a huge one must be refused, not overflow.
+    let need = (8 + n).saturating_add(end);
     if need > len {
         return Err(format!("{name} is truncated: its header needs {need} bytes, the file has {len}"));
     }

@@ -18,8 +18,11 @@ pub mod verify;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
+
+use tokio::sync::watch;
 
 use tonic::service::interceptor::InterceptedService;
 use tonic::{Code, Request, Response, Status, Streaming};
@@ -102,6 +105,7 @@ pub fn service(
     slot: Arc<ModelSlot>,
     robot: &[String],
     admin: &[String],
+    shutting_down: watch::Receiver<bool>,
 ) -> anyhow::Result<InterceptedService<CheckpointServiceServer<CheckpointApi>, AdminAuth>> {
     let auth = AdminAuth::new(robot, admin);
     let store = Store::new(config.store.clone());
@@ -109,7 +113,7 @@ pub fn service(
         store.prepare()?;
     }
     let api = CheckpointApi {
-        inner: Arc::new(Inner { config, store, slot, state: Mutex::default(), busy: Mutex::default() }),
+        inner: Arc::new(Inner { config, store, slot, state: Mutex::default(), busy: Mutex::default(), shutting_down }),
     };
     // Chunks of up to MAX_CHUNK_BYTES plus framing.
     let server = CheckpointServiceServer::new(api).max_decoding_message_size(MAX_CHUNK_BYTES + (64 << 10));
@@ -132,6 +136,8 @@ struct Inner {
     state: Mutex<State>,
     /// What is being pushed or activated now, if anything.
     busy: Mutex<Option<String>>,
+    /// Becomes true when the server starts draining: a push still uploading or verifying is given up.
+    shutting_down: watch::Receiver<bool>,
 }
 
 /// Clears [`Inner::busy`] when the push or activation ends, however it ends.
@@ -189,12 +195,19 @@ impl Inner {
         Ok(())
     }
 
-    /// Unpacks, verifies and commits a complete, checksummed upload. Runs on a blocking thread.
+    /// Resolves once the server starts draining.
+    async fn shutdown(&self) {
+        let _ = self.shutting_down.clone().wait_for(|down| *down).await;
+    }
+
+    /// Unpacks, verifies and commits a complete, checksummed upload. Runs on a blocking thread; once
+    /// `abandoned` is set (time budget spent, or shutdown) nothing is committed.
     fn verify_upload(
         &self,
         staging: &store::Staging,
         record: &PushRecord,
         serving: &ServedModel,
+        abandoned: &AtomicBool,
     ) -> Result<ServedModel, Failure> {
         // Test builds: FAILPOINTS="verify-stall=sleep(<ms>)" makes verification slow.
         fail::fail_point!("verify-stall");
@@ -202,6 +215,9 @@ impl Inner {
         let label = format!("<pushed {}>", record.version);
         let mut model =
             verify::load_verified(&dir.display().to_string(), &label, serving, &record.version, &self.config)?;
+        if abandoned.load(Ordering::Acquire) {
+            return Err(Failure::internal("verification was given up; nothing was stored"));
+        }
         let stored = self.store.commit(&dir, record).map_err(|e| match e {
             store::CommitError::Exists(_) => already_exists(e.to_string()),
             store::CommitError::Io(m) => Failure::internal(m),
@@ -252,15 +268,24 @@ impl CheckpointApi {
             .stage(&header.version)
             .map_err(|e| Failure::internal(format!("creating the staging directory: {e}")))?;
         let limit = inner.config.upload_timeout;
-        tokio::time::timeout(limit, upload::receive_payload(&mut stream, &header, &staging.payload())).await.map_err(
-            |_| {
-                Failure::new(
-                    Code::DeadlineExceeded,
-                    "upload_timeout",
-                    format!("the upload did not complete within upload_timeout_s ({} s)", limit.as_secs()),
-                )
-            },
-        )??;
+        let stopped = format!(
+            "the server is shutting down; version {} was not stored: push it again once it is back (or to another \
+             replica)",
+            header.version
+        );
+        let payload = staging.payload();
+        tokio::select! {
+            received = tokio::time::timeout(limit, upload::receive_payload(&mut stream, &header, &payload)) => {
+                received.map_err(|_| {
+                    Failure::new(
+                        Code::DeadlineExceeded,
+                        "upload_timeout",
+                        format!("the upload did not complete within upload_timeout_s ({} s)", limit.as_secs()),
+                    )
+                })??
+            }
+            () = inner.shutdown() => return Err(Failure::unavailable(stopped)),
+        }
         // Everything is in: verify and activate on a task of its own, so that a client going away now does
         // not leave the push half done.
         let record = PushRecord::new(header.version.clone(), header.sha256.clone(), header.size);
@@ -269,15 +294,24 @@ impl CheckpointApi {
             let verifier = inner.clone();
             let for_reply = record.clone();
             let limit = inner.config.verify_timeout;
+            let abandoned = Arc::new(AtomicBool::new(false));
+            let given_up = abandoned.clone();
             // The push slot stays taken until the verification thread is done, even past its time budget.
             let verification = tokio::task::spawn_blocking(move || {
-                let model = verifier.verify_upload(&staging, &record, &serving);
+                let model = verifier.verify_upload(&staging, &record, &serving, &given_up);
                 drop((staging, busy));
                 model
             });
-            let model = tokio::time::timeout(limit, verification)
-                .await
+            let outcome = tokio::select! {
+                outcome = tokio::time::timeout(limit, verification) => outcome,
+                () = inner.shutdown() => {
+                    abandoned.store(true, Ordering::Release);
+                    return Err(Failure::unavailable(stopped));
+                }
+            };
+            let model = outcome
                 .map_err(|_| {
+                    abandoned.store(true, Ordering::Release);
                     Failure::new(
                         Code::DeadlineExceeded,
                         "verify_timeout",

@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::net::TcpListener;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -49,9 +49,14 @@ pub struct Server {
 impl Server {
     /// Starts `seeq serve` on the parity fixture with `extra` flags and env, without waiting.
     pub fn spawn(extra: &[&str], envs: &[(&str, &str)], grpc_port: u16) -> Self {
+        Self::spawn_checkpoint(&fixture_checkpoint(), extra, envs, grpc_port)
+    }
+
+    /// The same on another checkpoint directory.
+    pub fn spawn_checkpoint(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)], grpc_port: u16) -> Self {
         let metrics_port = free_port();
         let mut cmd = Command::new(seeq_bin());
-        cmd.args(["serve", "--checkpoint", fixture_checkpoint().to_str().unwrap()])
+        cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
             .args(["--grpc-addr", &format!("127.0.0.1:{grpc_port}")])
             .args(["--metrics-addr", &format!("127.0.0.1:{metrics_port}")])
             .args(extra)
@@ -67,8 +72,13 @@ impl Server {
 
     /// Starts it on free ports and waits until it reports SERVING (a port taken in between: retry).
     pub async fn start(extra: &[&str], envs: &[(&str, &str)]) -> Self {
+        Self::start_checkpoint(&fixture_checkpoint(), extra, envs).await
+    }
+
+    /// The same on another checkpoint directory.
+    pub async fn start_checkpoint(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)]) -> Self {
         for _ in 0..5 {
-            let mut server = Self::spawn(extra, envs, free_port());
+            let mut server = Self::spawn_checkpoint(checkpoint, extra, envs, free_port());
             if server.wait_serving().await {
                 return server;
             }
