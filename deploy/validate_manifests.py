@@ -266,7 +266,8 @@ def serve_keys(repo):
     block = re.search(r"layered_config!\s*\{\s*ServeArgs\s*=>\s*ServeConfig\s*\{(.*?)\n\}\}", src, re.S)
     declared = {}
     if check(block, "src/config.rs: cannot find the `layered_config! { ServeArgs => ServeConfig {` block"):
-        for m in re.finditer(r'^\s*([a-z0-9_]+)\s*:\s*[^=\n]+=.*,\s*"(SEEQ_[A-Z0-9_]+)"\s*;\s*$', block.group(1), re.M):
+        # `key: Type = default, "ENV";` above `} optional {`, `key: Type, "ENV";` below it.
+        for m in re.finditer(r'^\s*([a-z0-9_]+)\s*:\s*[^\n]*?,\s*"(SEEQ_[A-Z0-9_]+)"\s*;\s*$', block.group(1), re.M):
             declared[m.group(1)] = m.group(2)
         check(len(declared) >= 10, f"src/config.rs: read only {len(declared)} serve keys (did the parser break?)")
     with open(os.path.join(repo, "config/seeq.toml"), "rb") as f:

@@ -154,6 +154,12 @@ layered_config! { ServeArgs => ServeConfig {
     max_image_pixels: u64 = crate::preprocess::DEFAULT_MAX_IMAGE_PIXELS, "SEEQ_MAX_IMAGE_PIXELS";
     /// Most requests preprocessed (images decoded) at once; 0 = the number of CPU cores.
     max_concurrent_preprocess: usize = 0, "SEEQ_MAX_CONCURRENT_PREPROCESS";
+    /// Level of the one log event per critic call (target `seeq::request`): off, error, warn, info, debug or
+    /// trace. It is shown when RUST_LOG lets that level through for that target.
+    request_log_level: RequestLogLevel = RequestLogLevel::Debug, "SEEQ_REQUEST_LOG_LEVEL";
+    /// Readiness goes NOT_SERVING when the backend has run one batch for longer than this many seconds (it
+    /// comes back when the batch ends); 0 = no stall check. A dead backend thread is always detected.
+    watchdog_stall_s: u64 = 60, "SEEQ_WATCHDOG_STALL_S";
 } optional {
     /// Checkpoint directory or hub repo id; unset = the built-in demo model.
     checkpoint: String, "SEEQ_CHECKPOINT";
@@ -170,6 +176,18 @@ layered_config! { ServeArgs => ServeConfig {
     /// TLS private key (PEM).
     tls_key: PathBuf, "SEEQ_TLS_KEY";
 }}
+
+/// The level of the per-request log event, or off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RequestLogLevel {
+    Off,
+    Error,
+    Warn,
+    Info,
+    Debug,
+    Trace,
+}
 
 /// Env var holding robot tokens directly (comma-separated), as an alternative to robot_tokens_file.
 pub const ROBOT_TOKENS_ENV: &str = "SEEQ_ROBOT_TOKENS";

@@ -2,14 +2,11 @@ use clap::Parser;
 use seeq::cli::{Cli, Command};
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    let cli = Cli::parse();
+    cli.log_format.init();
     // Fault injection in test builds (`--features failpoints`, FAILPOINTS env var); nothing otherwise.
     let _faults = fail::FailScenario::setup();
-    match Cli::parse().command {
+    match cli.command {
         Command::DemoCheckpoint { out, preset, seed } => {
             let cfg = seeq::demo::write_random_checkpoint(&out, preset, seed)?;
             let params = seeq::model::manifest::parameter_count(&cfg);

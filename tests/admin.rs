@@ -503,6 +503,7 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         ),
     ];
     let mut admin = t.admin().await;
+    let rss_before = t.server.peak_rss_mib();
     for (what, msgs, code, message) in cases {
         let err = push_messages(&mut admin, msgs).await.expect_err(what);
         assert_eq!(err.code(), code, "{what}: {err:?}");
@@ -516,6 +517,11 @@ async fn every_bad_push_leaves_the_serving_model_untouched_and_says_why() {
         assert!(!t.store.join("bad").exists(), "{what}");
         assert_eq!(t.staging_entries(), 0, "{what}: the staging directory is left behind");
     }
+    // Nothing was allocated from what the bad checkpoints declare (a million layers, 2^59 heads, a 100 MiB
+    // header): the verifications of good-sized ones (a full load and warm-up) are all it cost.
+    let rss_after = t.server.peak_rss_mib();
+    println!("peak RSS {rss_before:.0} MiB before the bad pushes, {rss_after:.0} MiB after");
+    assert!(rss_after - rss_before < 128.0, "peak RSS grew from {rss_before:.0} to {rss_after:.0} MiB");
 
     // One push at a time: while one is uploading, another push or an activation is refused with ABORTED.
     let (tx, rx) = tokio::sync::mpsc::channel(64);

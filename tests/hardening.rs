@@ -160,6 +160,7 @@ async fn idle_sockets_at_the_descriptor_limit_neither_spin_nor_hang_and_are_clos
     let cpu0 = server.cpu_seconds();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let busy = server.cpu_seconds() - cpu0;
+    println!("150 idle sockets at an open-files limit of 160: {busy:.2} CPU-s in 1.5 s");
     assert!(busy < 0.5, "the server burned {busy:.2} CPU-s in 1.5 s with idle sockets open");
     // A new client is refused quickly (shed), not left hanging until its deadline.
     let started = Instant::now();
@@ -172,6 +173,7 @@ async fn idle_sockets_at_the_descriptor_limit_neither_spin_nor_hang_and_are_clos
         Err(_) => true,
     };
     assert!(shed && started.elapsed() < Duration::from_secs(5), "shed after {:?}", started.elapsed());
+    println!("a new client at the connection cap is shed after {:?}", started.elapsed());
     // Idle connections end, and the server takes clients again.
     for mut socket in idle {
         socket.set_read_timeout(Some(Duration::from_secs(15))).unwrap();

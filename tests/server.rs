@@ -258,8 +258,9 @@ async fn the_queue_depth_gauge_returns_to_zero_after_timed_out_calls() {
         })
         .collect();
     for call in burst {
+        // The server's DEADLINE_EXCEEDED and the client's own timer race; either way the call failed.
         let status = call.await.unwrap().unwrap_err();
-        assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+        assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
     }
     common::until("the engine to drop every expired job", Duration::from_secs(10), || {
         server.metric("seeq_jobs_dropped_total", &[]) >= 8.0

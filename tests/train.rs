@@ -97,16 +97,16 @@ fn a_restarted_run_resumes_from_its_last_save() {
     let root = dataset(dir.path(), 30);
     let out = dir.path().join("run");
     let cfg = TrainConfig { steps: 2, push_every: 2, trainable: Trainable::Heads, ..config(&root, &out) };
-    Trainer::new(cfg.clone()).unwrap().run().unwrap();
+    let mut first = Trainer::new(cfg.clone()).unwrap();
+    first.run().unwrap();
     let mut resumed = Trainer::new(TrainConfig { steps: 3, ..cfg.clone() }).unwrap();
     assert_eq!(resumed.step_index(), 2);
+    // The resumed run keeps its name, so its pushes continue the same version series.
+    assert_eq!(resumed.run_name(), first.run_name());
+    assert!(first.run_name().starts_with("run-"), "{}", first.run_name());
     resumed.run().unwrap();
     assert_eq!(resumed.step_index(), 3);
-    // The resumed run keeps its name: both checkpoints are `<run>-step-NNNNNN` of one run.
-    let (two, three) = (saved_checkpoint(&out, 2), saved_checkpoint(&out, 3));
-    let run = |p: &Path| p.file_name().unwrap().to_str().unwrap().rsplit_once("-step-").unwrap().0.to_string();
-    assert_eq!(run(&two), run(&three));
-    assert!(run(&two).starts_with("run-"), "{two:?}");
+    let three = saved_checkpoint(&out, 3);
     let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(three.join("config.json")).unwrap()).unwrap();
     assert_eq!(saved["seeq"]["trained"]["steps"], serde_json::json!(3), "the lineage counts the resumed steps");
     assert_eq!(saved["seeq"]["trained"]["objective"], serde_json::json!("seeq-td-bon"));
@@ -276,14 +276,7 @@ fn micro_batches_give_the_same_step_as_the_whole_batch() {
     assert!((q_whole - q_parts).abs() < 1e-4, "{q_whole} vs {q_parts}");
 }
 
-/// The checkpoint a run into `out` saved at `step` (`out/checkpoints/<run>-step-NNNNNN`, one per step).
+/// The checkpoint a run into `out` saved at `step`.
 fn saved_checkpoint(out: &Path, step: usize) -> std::path::PathBuf {
-    let suffix = format!("-step-{step:06}");
-    let found: Vec<_> = std::fs::read_dir(out.join("checkpoints"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.file_name().unwrap().to_str().unwrap().ends_with(&suffix))
-        .collect();
-    assert_eq!(found.len(), 1, "checkpoints of step {step} in {}: {found:?}", out.display());
-    found[0].clone()
+    out.join("checkpoints").join(format!("step-{step:06}"))
 }

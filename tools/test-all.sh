@@ -35,6 +35,8 @@ SEEQ_BIN="$PWD/target/debug/seeq" .venv-test/bin/python -m pytest -q tools/tests
 
 echo "== buf lint"
 bash tools/buf/lint.sh
+echo "== Kubernetes manifests (schemas, cross-checks with config/seeq.toml)"
+bash deploy/validate.sh
 echo "== docker files (no engine: structure and COPY sources)"
 bash docker/check.sh
 echo "== clients: buf breaking, Python client, steering proxy, contract tests"

@@ -13,8 +13,31 @@ use crate::load::{DeviceSpec, Precision};
 #[derive(Debug, Parser)]
 #[command(name = "seeq", version, about = "Serve, score with and train SeeQ critics for robot fleets")]
 pub struct Cli {
+    /// Log format on stderr: text, or json (one JSON object a line: timestamp, level, target, fields).
+    #[arg(long, global = true, env = "SEEQ_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// How log events are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+impl LogFormat {
+    /// Installs the process's log subscriber: events on stderr in this format, filtered by RUST_LOG (default
+    /// info). Call once, first thing in main.
+    pub fn init(self) {
+        let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+        let builder = tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(filter);
+        match self {
+            LogFormat::Text => builder.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init(),
+            LogFormat::Json => builder.json().with_ansi(false).with_current_span(false).with_span_list(false).init(),
+        }
+    }
 }
 
 #[derive(Debug, Subcommand)]

@@ -6,15 +6,35 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::batcher::Batcher;
-use super::{Backend, EngineConfig, EngineError, Job};
+use super::{Backend, EngineConfig, EngineError, Heartbeat, Job};
 
-pub(super) fn spawn<B: Backend>(rx: Receiver<Job<B>>, config: EngineConfig) {
+/// Marks the backend thread dead when it ends, by a panic too (the watchdog reads it).
+struct AliveGuard(Arc<Heartbeat>);
+
+impl Drop for AliveGuard {
+    fn drop(&mut self) {
+        self.0.alive.store(false, std::sync::atomic::Ordering::Release);
+        self.0.set_busy(false);
+        if std::thread::panicking() {
+            tracing::error!("the backend thread panicked: no request will be answered any more");
+        }
+    }
+}
+
+pub(super) fn spawn<B: Backend>(rx: Receiver<Job<B>>, config: EngineConfig, heartbeat: Arc<Heartbeat>) {
     let mut batcher = Batcher::new(rx, config);
     std::thread::Builder::new()
         .name("seeq-backend".into())
         .spawn(move || {
+            let alive = AliveGuard(heartbeat);
             while let Some(batch) = batcher.next_batch() {
+                alive.0.set_busy(true);
+                // Test builds: FAILPOINTS="backend-stall=sleep(<ms>)" holds every batch (a stuck device), and
+                // "backend-panic=panic" kills the thread (a bug outside the guarded model run).
+                fail::fail_point!("backend-stall");
+                fail::fail_point!("backend-panic");
                 run_batch(batch);
+                alive.0.set_busy(false);
             }
             tracing::debug!("engine queue closed; backend thread exits");
         })

@@ -17,7 +17,7 @@ mod backend;
 mod batcher;
 mod served;
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -75,6 +75,8 @@ pub enum EngineError {
     DeadlineExceeded,
     #[error("the server is shutting down")]
     ShuttingDown,
+    #[error("this replica's inference backend has stopped; retry on another replica (it is being restarted)")]
+    BackendDead,
     #[error("inference failed: {0}")]
     Internal(String),
 }
@@ -138,17 +140,65 @@ impl Drop for Place {
     }
 }
 
+/// What the backend thread is doing, published by it for the server's watchdog.
+#[derive(Debug)]
+struct Heartbeat {
+    /// False once the backend thread has ended (panicked, or the queue closed).
+    alive: AtomicBool,
+    /// When the batch being run now was taken; None between batches.
+    busy_since: std::sync::Mutex<Option<Instant>>,
+}
+
+impl Default for Heartbeat {
+    fn default() -> Self {
+        Self { alive: AtomicBool::new(true), busy_since: std::sync::Mutex::new(None) }
+    }
+}
+
+impl Heartbeat {
+    fn set_busy(&self, busy: bool) {
+        *self.busy_since.lock().unwrap_or_else(|e| e.into_inner()) = busy.then(Instant::now);
+    }
+}
+
+/// The backend thread as the watchdog sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BackendState {
+    /// False once the backend thread has died (a panic outside a batch's guarded run): no job will ever be
+    /// answered again, and new ones are refused UNAVAILABLE.
+    pub alive: bool,
+    /// How long the batch being run now has been running; None between batches.
+    pub busy_for: Option<Duration>,
+}
+
+/// Reads the backend thread's [`BackendState`]; holding one does not keep the engine open.
+#[derive(Debug, Clone)]
+pub struct BackendMonitor(Arc<Heartbeat>);
+
+impl BackendMonitor {
+    pub fn state(&self) -> BackendState {
+        let busy_since = *self.0.busy_since.lock().unwrap_or_else(|e| e.into_inner());
+        BackendState { alive: self.0.alive.load(Ordering::Acquire), busy_for: busy_since.map(|t| t.elapsed()) }
+    }
+}
+
 /// Handle to the engine; cheap to clone. The backend thread stops when the last handle is dropped and the
 /// queue is drained.
 pub struct Engine<B: Backend> {
     queue: Sender<Job<B>>,
     depth: Arc<Depth>,
     max_queue: usize,
+    heartbeat: Arc<Heartbeat>,
 }
 
 impl<B: Backend> Clone for Engine<B> {
     fn clone(&self) -> Self {
-        Self { queue: self.queue.clone(), depth: self.depth.clone(), max_queue: self.max_queue }
+        Self {
+            queue: self.queue.clone(),
+            depth: self.depth.clone(),
+            max_queue: self.max_queue,
+            heartbeat: self.heartbeat.clone(),
+        }
     }
 }
 
@@ -164,12 +214,27 @@ impl<B: Backend> Engine<B> {
         let (queue, rx) = std::sync::mpsc::channel();
         let depth = Arc::new(Depth::default());
         let max_queue = config.max_queue.max(1);
-        backend::spawn(rx, config);
-        Self { queue, depth, max_queue }
+        let heartbeat = Arc::new(Heartbeat::default());
+        backend::spawn(rx, config, heartbeat.clone());
+        Self { queue, depth, max_queue, heartbeat }
     }
 
-    /// Admits one request, or refuses at once with QueueFull when `max_queue` are admitted already.
+    /// Whether the backend thread is alive, and how long its current batch has been running.
+    pub fn backend_state(&self) -> BackendState {
+        self.monitor().state()
+    }
+
+    /// A view of the backend thread that does not keep the engine open (for a watchdog).
+    pub fn monitor(&self) -> BackendMonitor {
+        BackendMonitor(self.heartbeat.clone())
+    }
+
+    /// Admits one request, or refuses at once with QueueFull when `max_queue` are admitted already (and with
+    /// BackendDead once the backend thread has died: nothing would answer it).
     pub fn admit(&self) -> Result<Admission<B>, EngineError> {
+        if !self.heartbeat.alive.load(Ordering::Acquire) {
+            return Err(EngineError::BackendDead);
+        }
         match self.depth.try_take(self.max_queue) {
             Some(place) => Ok(Admission { engine: self.clone(), place }),
             None => Err(EngineError::QueueFull(self.max_queue)),

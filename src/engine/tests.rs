@@ -262,3 +262,21 @@ async fn a_job_gives_back_its_place_once_the_batcher_takes_it() {
     waiting.await.unwrap().unwrap();
     assert_eq!(engine.queue_depth(), 0);
 }
+
+#[tokio::test]
+async fn the_backend_state_tells_how_long_the_current_batch_has_run() {
+    let engine = Engine::start(config(8, 1000, 0, 16));
+    let (model, control) = fake("m");
+    assert_eq!(engine.backend_state(), BackendState { alive: true, busy_for: None });
+    let gate = hold(&engine, &model, &control).await;
+    let state = engine.backend_state();
+    assert!(state.alive && state.busy_for.is_some(), "{state:?}");
+    control.release.send(()).unwrap();
+    gate.await.unwrap().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while engine.backend_state().busy_for.is_some() {
+        assert!(Instant::now() < deadline, "the backend never became idle");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    assert!(engine.backend_state().alive);
+}

@@ -81,6 +81,14 @@ pub enum UnpackError {
 /// Unpacks the payload archive into `dest`: regular files with plain names only (a leading "./" and a "."
 /// directory entry, as `tar -C dir .` writes them, are accepted). Returns the file names.
 pub fn unpack(archive: &Path, dest: &Path) -> Result<Vec<String>, UnpackError> {
+    unpack_with(archive, |name| std::fs::File::create_new(dest.join(name)))
+}
+
+/// [`unpack`], each file written to what `create` opens for its name.
+fn unpack_with<W: std::io::Write>(
+    archive: &Path,
+    mut create: impl FnMut(&str) -> std::io::Result<W>,
+) -> Result<Vec<String>, UnpackError> {
     use UnpackError::{Invalid, Io};
     let file = std::fs::File::open(archive).map_err(|e| Io(format!("opening the payload: {e}")))?;
     let mut archive = tar::Archive::new(std::io::BufReader::new(file));
@@ -105,7 +113,7 @@ pub fn unpack(archive: &Path, dest: &Path) -> Result<Vec<String>, UnpackError> {
         if !seen.insert(name.to_string()) {
             return Err(Invalid(format!("archive has {name:?} twice")));
         }
-        let mut out = std::fs::File::create_new(dest.join(name)).map_err(|e| Io(format!("writing {name}: {e}")))?;
+        let mut out = create(name).map_err(|e| Io(format!("writing {name}: {e}")))?;
         std::io::copy(&mut entry, &mut out).map_err(|e| match e.kind() {
             // A short or corrupt entry is the archive's fault; anything else is the disk's.
             std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::InvalidData => {
@@ -209,6 +217,19 @@ mod tests {
             let err = unpack(archive(&entries).path(), dest.path()).unwrap_err();
             assert!(matches!(err, UnpackError::Invalid(_)) && err.to_string().contains(want), "{entries:?}: {err}");
             assert!(!dest.path().parent().unwrap().join("evil").exists());
+        }
+    }
+
+    #[test]
+    fn a_full_disk_is_the_servers_fault_not_the_archives() {
+        let dir = tempfile::tempdir().unwrap();
+        let payload = dir.path().join("payload.tar");
+        std::fs::write(&payload, archive_bytes(&fixture()).unwrap()).unwrap();
+        // /dev/full answers every write with ENOSPC.
+        let full = |_: &str| std::fs::OpenOptions::new().write(true).open("/dev/full");
+        match unpack_with(&payload, full) {
+            Err(UnpackError::Io(message)) => assert!(message.contains("No space left"), "{message}"),
+            other => panic!("a full disk must be an I/O error, got {other:?}"),
         }
     }
 }

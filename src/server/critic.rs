@@ -7,7 +7,7 @@ use std::time::Instant;
 use prost::Message;
 use tonic::{Request, Response, Status};
 
-use super::metrics::RpcTimer;
+use super::metrics::{RequestLog, RpcTimer};
 use super::status::Failure;
 use super::transport::{Admitted, Deadline};
 use crate::engine::{Admission, EngineError, ModelSlot, ServedModel};
@@ -103,6 +103,7 @@ impl CriticApi {
     async fn run<R: Message + Send + 'static>(
         &self,
         request: Request<R>,
+        log: &mut RequestLog,
         prepare: impl FnOnce(&ServedModel, &R) -> Result<CriticInput, Failure> + Send + 'static,
     ) -> Result<(crate::model::CriticOutput, R, Arc<ServedModel>), Failure> {
         let deadline = deadline_of(&request);
@@ -110,7 +111,9 @@ impl CriticApi {
         let request = request.into_inner();
         self.check_size(&request)?;
         let model = self.model()?;
+        log.model_version = Some(model.version.clone());
         let for_prep = model.clone();
+        let waited = Instant::now();
         let permit = self.preprocess.clone().acquire_owned().await.map_err(|_| EngineError::ShuttingDown)?;
         let started = Instant::now();
         let (input, request) = tokio::task::spawn_blocking(move || {
@@ -121,18 +124,27 @@ impl CriticApi {
         .await
         .map_err(|e| Failure::internal(format!("preprocessing panicked: {e}")))??;
         metrics::histogram!("seeq_preprocess_duration_seconds").record(started.elapsed().as_secs_f64());
+        log.preprocess = Some(waited.elapsed());
+        let queued = Instant::now();
         let submitted = admission.submit(model.clone(), input, deadline);
         let out = match deadline {
-            Some(d) => {
-                tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded)??
-            }
-            None => submitted.await?,
+            Some(d) => tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded),
+            None => Ok(submitted.await),
         };
-        Ok((out, request, model))
+        log.engine = Some(queued.elapsed());
+        Ok((out??, request, model))
     }
 
-    async fn decode(&self, request: Request<pb::DecodeSubtaskRequest>) -> Result<pb::DecodeSubtaskResponse, Failure> {
-        let (out, _, model) = self.run(request, |m, r| prepare_decode(&m.critic.preprocessor, r)).await?;
+    async fn decode(
+        &self,
+        request: Request<pb::DecodeSubtaskRequest>,
+        log: &mut RequestLog,
+    ) -> Result<pb::DecodeSubtaskResponse, Failure> {
+        if let Some(obs) = &request.get_ref().observation {
+            log.set_robot_id(&obs.robot_id);
+        }
+        log.decode = Some(true);
+        let (out, _, model) = self.run(request, log, |m, r| prepare_decode(&m.critic.preprocessor, r)).await?;
         Ok(pb::DecodeSubtaskResponse {
             subtask: model.critic.preprocessor.prompt().decode(&out.subtask_ids),
             model_version: model.version.clone(),
@@ -142,8 +154,16 @@ impl CriticApi {
     async fn score(
         &self,
         request: Request<pb::ScoreCandidatesRequest>,
+        log: &mut RequestLog,
     ) -> Result<pb::ScoreCandidatesResponse, Failure> {
-        let (out, request, model) = self.run(request, |m, r| prepare_score(&m.critic.preprocessor, r)).await?;
+        let r = request.get_ref();
+        if let Some(obs) = &r.observation {
+            log.set_robot_id(&obs.robot_id);
+        }
+        log.candidates = r.candidates.as_ref().map(|c| u64::from(c.count));
+        log.decode = Some(r.subtask.is_none());
+        let (out, request, model) = self.run(request, log, |m, r| prepare_score(&m.critic.preprocessor, r)).await?;
+        log.decode = Some(out.subtask_decoded);
         let q_values = out.q_values.unwrap_or_default();
         let subtask = match request.subtask {
             Some(given) => given,
@@ -158,8 +178,9 @@ impl CriticApi {
         })
     }
 
-    fn info(&self) -> Result<pb::GetModelInfoResponse, Failure> {
+    fn info(&self, log: &mut RequestLog) -> Result<pb::GetModelInfoResponse, Failure> {
         let model = self.model()?;
+        log.model_version = Some(model.version.clone());
         let cfg = &model.critic.config;
         Ok(pb::GetModelInfoResponse {
             model_version: model.version.clone(),
@@ -191,20 +212,26 @@ impl CriticService for CriticApi {
         &self,
         request: Request<pb::DecodeSubtaskRequest>,
     ) -> Result<Response<pb::DecodeSubtaskResponse>, Status> {
-        RpcTimer::start("DecodeSubtask").finish(self.decode(request).await)
+        let mut timer = RpcTimer::start("DecodeSubtask");
+        let result = self.decode(request, timer.log()).await;
+        timer.finish(result)
     }
 
     async fn score_candidates(
         &self,
         request: Request<pb::ScoreCandidatesRequest>,
     ) -> Result<Response<pb::ScoreCandidatesResponse>, Status> {
-        RpcTimer::start("ScoreCandidates").finish(self.score(request).await)
+        let mut timer = RpcTimer::start("ScoreCandidates");
+        let result = self.score(request, timer.log()).await;
+        timer.finish(result)
     }
 
     async fn get_model_info(
         &self,
         _request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::GetModelInfoResponse>, Status> {
-        RpcTimer::start("GetModelInfo").finish(self.info())
+        let mut timer = RpcTimer::start("GetModelInfo");
+        let result = self.info(timer.log());
+        timer.finish(result)
     }
 }

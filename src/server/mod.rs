@@ -17,10 +17,11 @@ use anyhow::Context;
 use tokio::net::TcpListener;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
+use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 use crate::config::{ServeConfig, ROBOT_TOKENS_ENV};
-use crate::engine::{Engine, ModelSlot, ServedModel};
+use crate::engine::{BackendMonitor, Engine, ModelSlot, ServedModel};
 use crate::load::LoadedCritic;
 use crate::model::{Candidates, CriticInput};
 use crate::proto::v1::critic_service_server::CriticServiceServer;
@@ -54,9 +55,30 @@ pub fn model_version(critic: &LoadedCritic) -> String {
     }
 }
 
+thread_local! {
+    /// How long the last warm-up on this thread took (for [`metrics::timed_load`]).
+    static WARM_UP_TIME: std::cell::Cell<Option<Duration>> = const { std::cell::Cell::new(None) };
+}
+
+/// The time of the last [`warm_up`] run on this thread, if any since the last call.
+pub(crate) fn take_warm_up_time() -> Option<Duration> {
+    WARM_UP_TIME.with(|t| t.take())
+}
+
 /// One decode + score through the model, so the first robot does not pay for lazy allocations. Returns its
-/// output (checkpoint pushes check that its Q-values are finite).
+/// output (checkpoint pushes check that its Q-values are finite). Timed as `seeq_model_warmup_duration_seconds`.
 pub(crate) fn warm_up(critic: &LoadedCritic) -> crate::Result<Vec<crate::model::CriticOutput>> {
+    let started = std::time::Instant::now();
+    let out = warm_up_pass(critic);
+    let took = started.elapsed();
+    WARM_UP_TIME.with(|t| t.set(Some(took)));
+    if out.is_ok() {
+        ::metrics::histogram!("seeq_model_warmup_duration_seconds").record(took.as_secs_f64());
+    }
+    out
+}
+
+fn warm_up_pass(critic: &LoadedCritic) -> crate::Result<Vec<crate::model::CriticOutput>> {
     let cfg = &critic.config;
     let size = cfg.vision_config.image_size;
     let gray = candle_core::Tensor::zeros((3, size, size), candle_core::DType::F32, &candle_core::Device::Cpu)?;
@@ -85,6 +107,108 @@ fn robot_tokens(config: &ServeConfig) -> anyhow::Result<Vec<String>> {
     Ok(tokens)
 }
 
+/// The health service name that stays SERVING while the process can answer; NOT_SERVING only once the
+/// backend thread has died (a liveness probe: restart the process).
+pub const LIVENESS_SERVICE: &str = "liveness";
+
+/// The readiness services: "" (the whole server) and the critic service.
+const READINESS_SERVICES: [&str; 2] = ["", <CriticServiceServer<CriticApi> as tonic::server::NamedService>::NAME];
+
+/// What readiness and liveness are made of.
+#[derive(Debug, Default, Clone, Copy)]
+struct HealthFlags {
+    loaded: bool,
+    draining: bool,
+    stalled: bool,
+    dead: bool,
+}
+
+/// The one writer of the health statuses: readiness ("" and seeq.v1.CriticService) is SERVING only when the
+/// model is loaded, the server is not draining and the backend is neither stalled nor dead; liveness only
+/// goes NOT_SERVING when the backend is dead. A status is written only when it changes.
+struct Health {
+    reporter: HealthReporter,
+    state: tokio::sync::Mutex<(HealthFlags, Option<(ServingStatus, ServingStatus)>)>,
+}
+
+impl Health {
+    async fn new(reporter: HealthReporter) -> Arc<Self> {
+        let health = Arc::new(Self { reporter, state: tokio::sync::Mutex::new((HealthFlags::default(), None)) });
+        health.update(|_| {}).await;
+        health
+    }
+
+    async fn update(&self, change: impl FnOnce(&mut HealthFlags)) {
+        let mut state = self.state.lock().await;
+        change(&mut state.0);
+        let f = state.0;
+        let serving = |yes: bool| if yes { ServingStatus::Serving } else { ServingStatus::NotServing };
+        let ready = serving(f.loaded && !f.draining && !f.stalled && !f.dead);
+        let live = serving(!f.dead);
+        let (old_ready, old_live) = match state.1 {
+            Some((r, l)) => (Some(r), Some(l)),
+            None => (None, None),
+        };
+        if old_ready != Some(ready) {
+            for name in READINESS_SERVICES {
+                self.reporter.set_service_status(name, ready).await;
+            }
+        }
+        if old_live != Some(live) {
+            self.reporter.set_service_status(LIVENESS_SERVICE, live).await;
+        }
+        state.1 = Some((ready, live));
+    }
+}
+
+/// Watches the backend thread: readiness NOT_SERVING while one batch has run longer than `stall` (None: no
+/// stall check), and readiness and liveness NOT_SERVING for good once the thread has died.
+async fn watchdog(backend: BackendMonitor, health: Arc<Health>, stall: Option<Duration>) {
+    let period =
+        stall.map_or(Duration::from_millis(500), |s| (s / 4).clamp(Duration::from_millis(50), Duration::from_secs(1)));
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut was_stalled = false;
+    metrics::set_backend_health(true, false);
+    loop {
+        tick.tick().await;
+        let state = backend.state();
+        if !state.alive {
+            if health.state.lock().await.0.draining {
+                return; // the engine closed at the end of a drain
+            }
+            tracing::error!("watchdog: the backend thread has died: NOT_SERVING (readiness and liveness)");
+            metrics::set_backend_health(false, false);
+            health.update(|f| f.dead = true).await;
+            return;
+        }
+        let stalled = matches!((stall, state.busy_for), (Some(limit), Some(busy)) if busy > limit);
+        if stalled != was_stalled {
+            if stalled {
+                tracing::warn!(
+                    busy_s = state.busy_for.map(|b| b.as_secs_f64()),
+                    "watchdog: the backend has made no \
+                    progress for longer than watchdog_stall_s: readiness NOT_SERVING"
+                );
+            } else {
+                tracing::info!("watchdog: the backend made progress again");
+            }
+            metrics::set_backend_health(true, stalled);
+            health.update(|f| f.stalled = stalled).await;
+            was_stalled = stalled;
+        }
+    }
+}
+
+/// Aborts a task when dropped.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// Serves until `shutdown` resolves, then drains. `listener` is already bound; the model comes from
 /// `loader` (NOT_SERVING until it is loaded and warmed up). Returns an error if the model cannot be loaded.
 pub async fn serve(
@@ -93,9 +217,9 @@ pub async fn serve(
     loader: Loader,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
-    health.set_service_status("", ServingStatus::NotServing).await;
+    let (reporter, health_service) = tonic_health::server::health_reporter();
+    let health = Health::new(reporter).await;
+    metrics::set_request_log_level(config.request_log_level);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -112,6 +236,8 @@ pub async fn serve(
         tracing::info!(robot_tokens = tokens.robot_count(), "bearer-token auth is on");
     }
     let engine = Engine::start(config.engine());
+    let stall = (config.watchdog_stall_s > 0).then(|| Duration::from_secs(config.watchdog_stall_s));
+    let _watchdog = AbortOnDrop(tokio::spawn(watchdog(engine.monitor(), health.clone(), stall)));
     let slot = Arc::new(ModelSlot::default());
     let admin_config = admin::AdminConfig::from_serve(&config);
     if !admins.is_empty() {
@@ -167,8 +293,7 @@ pub async fn serve(
             _ = shutdown => tracing::info!("shutdown requested: draining in-flight requests"),
             _ = stop_rx => {}
         }
-        drain_health.set_not_serving::<CriticServiceServer<CriticApi>>().await;
-        drain_health.set_service_status("", ServingStatus::NotServing).await;
+        drain_health.update(|f| f.draining = true).await;
         let _ = shutting_down.send(true);
         drain_started.notify_one();
     };
@@ -183,10 +308,12 @@ pub async fn serve(
     tracing::info!(%addr, "gRPC listening (NOT_SERVING until the model is warmed up)");
 
     let load = async move {
-        let model = tokio::task::spawn_blocking(move || -> anyhow::Result<ServedModel> {
-            let model = loader()?;
-            warm_up(&model.critic).context("warm-up forward pass")?;
-            Ok(model)
+        let model = tokio::task::spawn_blocking(move || {
+            metrics::timed_load(|| -> anyhow::Result<ServedModel> {
+                let model = loader()?;
+                warm_up(&model.critic).context("warm-up forward pass")?;
+                Ok(model)
+            })
         })
         .await??;
         let demo = model.critic.config.seeq.demo;
@@ -194,8 +321,7 @@ pub async fn serve(
         log_lineage(&model);
         metrics::set_model_info(&version, demo, None);
         slot.swap(Arc::new(model));
-        health.set_serving::<CriticServiceServer<CriticApi>>().await;
-        health.set_service_status("", ServingStatus::Serving).await;
+        health.update(|f| f.loaded = true).await;
         tracing::info!(%version, "model loaded and warmed up: SERVING");
         anyhow::Ok(())
     };

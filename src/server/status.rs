@@ -112,6 +112,7 @@ impl From<EngineError> for Failure {
             EngineError::QueueFull(_) => (Code::ResourceExhausted, "queue_full"),
             EngineError::DeadlineExceeded => (Code::DeadlineExceeded, "deadline_exceeded"),
             EngineError::ShuttingDown => (Code::Unavailable, "shutting_down"),
+            EngineError::BackendDead => (Code::Unavailable, "backend_dead"),
             EngineError::Internal(_) => (Code::Internal, "internal"),
         };
         Self::new(code, reason, e.to_string())

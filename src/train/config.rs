@@ -33,7 +33,8 @@ pub enum PushFailure {
 }
 
 layered_config! { TrainArgs => TrainConfig {
-    /// Output directory: checkpoints/<run>-step-NNNNNN/ and resume/.
+    /// Output directory: checkpoints/step-NNNNNN/ (pushed as version <run>-step-NNNNNN, <run> = this
+    /// directory's name and a random suffix drawn when the run starts) and resume/.
     out: PathBuf = PathBuf::from("runs/seeq"), "SEEQ_TRAIN_OUT";
     /// Optimiser steps.
     steps: usize = 1000, "SEEQ_TRAIN_STEPS";

@@ -441,11 +441,11 @@ impl Trainer {
             .collect()
     }
 
-    /// Writes the target network as a checkpoint directory `out/checkpoints/<run>-step-NNNNNN` (also its
-    /// version) with its lineage, and returns both.
+    /// Writes the target network with its lineage as a checkpoint directory `out/checkpoints/step-NNNNNN`, and
+    /// returns it with the version it is pushed as, `<run>-step-NNNNNN`.
     pub fn save_checkpoint(&self) -> anyhow::Result<(String, PathBuf)> {
         let version = format!("{}-step-{:06}", self.run, self.step);
-        let dir = self.cfg.out.join("checkpoints").join(&version);
+        let dir = self.cfg.out.join("checkpoints").join(format!("step-{:06}", self.step));
         let tokenizer_json = std::fs::read(&self.source.files.tokenizer)?;
         let norm_stats_json = std::fs::read(&self.source.files.norm_stats)?;
         let mut config = self.model_cfg.clone();
@@ -461,6 +461,11 @@ impl Trainer {
         )?;
         self.save_resume()?;
         Ok((version, dir))
+    }
+
+    /// This run's name, which its pushed versions start with.
+    pub fn run_name(&self) -> &str {
+        &self.run
     }
 
     /// Everything a resumed run needs to continue exactly: online and target networks, optimiser moments, the

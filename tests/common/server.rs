@@ -245,3 +245,59 @@ pub async fn raw_status(response: h2::client::ResponseFuture) -> (i32, String) {
     let trailers = body.trailers().await.unwrap().expect("trailers");
     pick(&trailers).expect("grpc-status in the trailers")
 }
+
+/// The lines a server wrote on stderr so far (opt-in: [`TestServer::start_capturing_stderr`]); they are also
+/// echoed to the test's stderr.
+#[derive(Clone, Default)]
+pub struct CapturedStderr(std::sync::Arc<std::sync::Mutex<Vec<String>>>);
+
+impl CapturedStderr {
+    pub fn lines(&self) -> Vec<String> {
+        self.0.lock().unwrap().clone()
+    }
+
+    fn read_from(&self, stderr: std::process::ChildStderr) {
+        let lines = self.0.clone();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("{line}");
+                lines.lock().unwrap().push(line);
+            }
+        });
+    }
+}
+
+impl TestServer {
+    /// [`TestServer::start`] with the server's stderr captured (every other start inherits it).
+    pub async fn start_capturing_stderr(
+        checkpoint: &Path,
+        extra: &[&str],
+        envs: &[(&str, &str)],
+    ) -> (Self, CapturedStderr) {
+        for _ in 0..5 {
+            let (grpc_port, metrics_port) = (free_port(), free_port());
+            let mut cmd = serve_command(checkpoint, grpc_port, metrics_port, extra, &[]);
+            cmd.stderr(Stdio::piped());
+            for (k, v) in envs {
+                cmd.env(k, v);
+            }
+            let mut child = cmd.spawn().expect("seeq serve starts");
+            let captured = CapturedStderr::default();
+            captured.read_from(child.stderr.take().expect("piped stderr"));
+            let mut server = Self { child, grpc_port, metrics_port };
+            if server.wait_serving().await {
+                return (server, captured);
+            }
+        }
+        panic!("seeq serve did not start after 5 tries");
+    }
+
+    /// The health status of `service` ("" for the whole server, "liveness", "seeq.v1.CriticService"); None if
+    /// the server cannot be asked.
+    pub async fn health_of(&self, service: &str) -> Option<ServingStatus> {
+        let channel = Channel::from_shared(self.url()).unwrap().connect().await.ok()?;
+        let reply = HealthClient::new(channel).check(HealthCheckRequest { service: service.into() }).await.ok()?;
+        ServingStatus::try_from(reply.into_inner().status).ok()
+    }
+}

@@ -25,7 +25,7 @@ IMAGE_FORMATS = ("raw", "jpeg", "png")
 @dataclasses.dataclass(frozen=True)
 class ActionSpace:
     """What the values of one action step mean. `kind` "eef_chunk_delta" (SeeQ): end-effector poses as
-    chunk-wise deltas w.r.t. the current state (SPEC §3); "" from a server too old to say."""
+    chunk-wise deltas w.r.t. the current state (docs/method.md); "" from a server too old to say."""
 
     kind: str
     dimension_names: tuple[str, ...]

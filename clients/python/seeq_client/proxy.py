@@ -191,7 +191,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--action-space",
         choices=list(ACTION_SPACES),
         default=None,
-        help="REQUIRED: what the policy's actions are. eef_chunk_delta: chunk-wise EEF deltas (SPEC §3), the "
+        help="REQUIRED: what the policy's actions are. eef_chunk_delta: chunk-wise EEF deltas (docs/method.md), the "
         "critic's own, scored as they are; eef_absolute: absolute 14-D EEF poses, scored as their chunk-wise deltas "
         "w.r.t. obs['state']; joint: joint positions (openpi's stock ALOHA policies), refused by a SeeQ critic, "
         "since joint angles have no EEF deltas without the robot's kinematics. The critic reports the space it "

@@ -66,7 +66,7 @@ def _matrix_to_euler_xyz(m: np.ndarray) -> np.ndarray:
 
 def chunkwise_delta(actions: np.ndarray, state: np.ndarray) -> np.ndarray:
     """Absolute 14-D bimanual EEF actions [..., 14] to the critic's chunk-wise deltas w.r.t. `state` [14]
-    (SPEC §3): positions a - s, each rpy triple the extrinsic-xyz angles of R(a)·R(s)^-1, grippers absolute."""
+    (docs/method.md): positions a - s, each rpy triple the extrinsic-xyz angles of R(a)·R(s)^-1, grippers absolute."""
     a = np.asarray(actions, dtype=np.float64)
     s = np.asarray(state, dtype=np.float64).reshape(-1)
     if a.shape[-1] != 14 or s.shape[0] < 14:
@@ -82,7 +82,7 @@ def chunkwise_delta(actions: np.ndarray, state: np.ndarray) -> np.ndarray:
 # The action spaces a policy may state, in the words of the messages. The critic says which one it scores
 # (ModelInfo.action_space.kind); scoring actions of another space gives scores that are silently wrong.
 ACTION_SPACES: dict[str, str] = {
-    "eef_chunk_delta": "chunk-wise EEF deltas, SPEC §3",
+    "eef_chunk_delta": "chunk-wise EEF deltas, docs/method.md",
     "eef_absolute": "absolute EEF poses",
     "joint": "joint positions",
 }
@@ -138,7 +138,7 @@ class SteeredPolicy:
        the policy samples a batch: with `batch_key`, the call carries `obs[batch_key] = N` and must return
        N x H x D actions; a policy whose single reply already holds N x H x D actions is used as is;
     2. scores them with the critic; the subtask is decoded (on the scoring pass) every `decode_every` calls,
-       and whenever the prompt changes, and reused in between (SPEC §5: every 4 replans);
+       and whenever the prompt changes, and reused in between (the paper's cadence: every 4 replans);
     3. returns the policy's reply for the best chunk, with `actions` the best chunk, plus `q_values` (float32,
        one per candidate), `predicted_subtask` and `subtask_decoded`.
 

@@ -224,7 +224,7 @@ def test_an_action_space_the_critic_cannot_score_exits_2_before_serving(server, 
     assert r.returncode == 2, r.stderr
     assert (
         "seeq-steer-proxy: the policy's actions are joint positions; this critic scores eef_chunk_delta actions "
-        "(chunk-wise EEF deltas, SPEC §3). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' "
+        "(chunk-wise EEF deltas, docs/method.md). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' "
         "(seeq-steer-proxy --action-space eef_absolute), or use a critic trained on joint positions."
     ) in r.stderr
     r = run()

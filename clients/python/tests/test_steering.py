@@ -257,10 +257,10 @@ REFUSED = [
     # (the policy's stated action space, the critic's kind, what the message must say)
     ({"action_space": "joint"}, "eef_chunk_delta",
      "the policy's actions are joint positions; this critic scores eef_chunk_delta actions (chunk-wise EEF deltas, "
-     "SPEC §3). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' (seeq-steer-proxy "
+     "docs/method.md). Serve a policy that outputs EEF poses and pass action_space='eef_absolute' (seeq-steer-proxy "
      "--action-space eef_absolute), or use a critic trained on joint positions."),
     ({}, "eef_chunk_delta", "state the policy's action space (action_space=..., --action-space): one of "
-     "'eef_chunk_delta' (chunk-wise EEF deltas, SPEC §3), 'eef_absolute' (absolute EEF poses), 'joint' (joint "
+     "'eef_chunk_delta' (chunk-wise EEF deltas, docs/method.md), 'eef_absolute' (absolute EEF poses), 'joint' (joint "
      "positions)"),
     ({"action_space": "joints"}, "eef_chunk_delta", "action space 'joints' is not one of 'eef_chunk_delta' ("),
     ({"action_space": "joint", "absolute_actions": True}, "eef_chunk_delta",

@@ -278,7 +278,7 @@ impl From<pb::DecodeSubtaskResponse> for DecodeResult {
 /// your policy's space and convert to this one, or refuse, before scoring.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ActionSpace {
-    /// "eef_chunk_delta" for SeeQ: end-effector poses as chunk-wise deltas w.r.t. the current state (SPEC §3);
+    /// "eef_chunk_delta" for SeeQ: end-effector poses as chunk-wise deltas w.r.t. the current state (docs/method.md);
     /// empty from a server too old to say.
     pub kind: String,
     /// One name per value of a step, e.g. "left_x", ..., "right_gripper".

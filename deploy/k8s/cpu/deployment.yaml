@@ -85,7 +85,7 @@ spec:
           # Native gRPC probes (grpc.health.v1, plaintext; with tls_cert/tls_key set use an exec probe with
           # grpc_health_probe -tls instead). Readiness services ("" or seeq.v1.CriticService) are SERVING only
           # with the model loaded and warmed up and the server not draining; "liveness" is SERVING while the
-          # process and its backend thread are alive and making progress.
+          # process and its backend thread are alive (a stalled backend fails readiness only).
           startupProbe:
             # Holds off liveness until the first model is loaded and warmed up: up to 60 x 10 s = 10 min.
             grpc:
@@ -102,7 +102,7 @@ spec:
             timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
-            # Restart only when the backend died or is stuck with work queued (3 x 10 s in a row).
+            # Restart only when the backend thread died (3 x 10 s in a row); a stalled one only fails readiness.
             grpc:
               port: 50051
               service: liveness

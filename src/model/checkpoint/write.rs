@@ -36,7 +36,11 @@ pub fn write_files(dir: &Path, contents: &CheckpointContents<'_>) -> anyhow::Res
     // transformers reads safetensors only with a "format" entry in the metadata.
     let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
     let ordered: BTreeMap<&String, &Tensor> = contents.tensors.iter().collect();
-    safetensors::serialize_to_file(ordered, Some(metadata), &dir.join(WEIGHTS_FILE))?;
+    let weights = dir.join(WEIGHTS_FILE);
+    safetensors::serialize_to_file(ordered, Some(metadata), &weights)?;
+    // safetensors writes through a private (0600) temporary file: give the weights the mode every other file
+    // gets from the umask, so a server running as another user can read them.
+    std::fs::set_permissions(&weights, std::fs::metadata(dir.join(CONFIG_FILE))?.permissions())?;
     std::fs::write(dir.join(TOKENIZER_FILE), contents.tokenizer_json)?;
     std::fs::write(dir.join(NORM_STATS_FILE), contents.norm_stats_json)?;
     Ok(())

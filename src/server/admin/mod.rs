@@ -213,8 +213,9 @@ impl Inner {
         fail::fail_point!("verify-stall");
         let dir = verify::unpack_upload(staging)?;
         let label = format!("<pushed {}>", record.version);
-        let mut model =
-            verify::load_verified(&dir.display().to_string(), &label, serving, &record.version, &self.config)?;
+        let mut model = super::metrics::timed_load(|| {
+            verify::load_verified(&dir.display().to_string(), &label, serving, &record.version, &self.config)
+        })?;
         if abandoned.load(Ordering::Acquire) {
             return Err(Failure::internal("verification was given up; nothing was stored"));
         }
@@ -421,10 +422,11 @@ impl CheckpointApi {
             let loader = inner.clone();
             let label = format!("<version {version}>");
             let v = version.clone();
-            let model =
-                tokio::task::spawn_blocking(move || verify::load_verified(&spec, &label, &serving, &v, &loader.config))
-                    .await
-                    .map_err(|e| Failure::internal(format!("loading panicked: {e}")))??;
+            let model = tokio::task::spawn_blocking(move || {
+                super::metrics::timed_load(|| verify::load_verified(&spec, &label, &serving, &v, &loader.config))
+            })
+            .await
+            .map_err(|e| Failure::internal(format!("loading panicked: {e}")))??;
             let replaced = inner.activate(Arc::new(model)).unwrap_or_default();
             Ok(pb::ActivateCheckpointResponse { version, previous_version: replaced, loaded_from_store: true })
         });
@@ -439,7 +441,12 @@ impl CheckpointService for CheckpointApi {
         request: Request<Streaming<pb::PushCheckpointRequest>>,
     ) -> Result<Response<pb::PushCheckpointResponse>, Status> {
         let timer = RpcTimer::start("PushCheckpoint");
+        let started = std::time::Instant::now();
         let result = self.push(request).await;
+        super::metrics::record_push(started, &result);
+        if result.as_ref().is_ok_and(|r| r.activated) {
+            super::metrics::record_activation("push", true, None);
+        }
         if let Err(f) = &result {
             tracing::warn!(code = ?f.status.code(), message = f.status.message(), "checkpoint push refused");
         }
@@ -457,7 +464,11 @@ impl CheckpointService for CheckpointApi {
         &self,
         request: Request<pb::ActivateCheckpointRequest>,
     ) -> Result<Response<pb::ActivateCheckpointResponse>, Status> {
-        RpcTimer::start("ActivateCheckpoint").finish(self.activate(request.into_inner()).await)
+        let timer = RpcTimer::start("ActivateCheckpoint");
+        let started = std::time::Instant::now();
+        let result = self.activate(request.into_inner()).await;
+        super::metrics::record_activation("activate", result.is_ok(), Some(started));
+        timer.finish(result)
     }
 }
 

@@ -27,13 +27,17 @@ fn incompatible(message: impl Into<String>) -> Failure {
 pub fn unpack_upload(staging: &Staging) -> Result<PathBuf, Failure> {
     let dir = staging.checkpoint();
     std::fs::create_dir_all(&dir).map_err(|e| Failure::internal(format!("creating the staging directory: {e}")))?;
-    crate::push::unpack(&staging.payload(), &dir).map_err(|e| match e {
-        UnpackError::Invalid(m) => failed(m),
-        // The server's disk, not the checkpoint: worth a retry once space is freed.
-        UnpackError::Io(m) => Failure::internal(format!("the server could not store the upload: {m}")),
-    })?;
+    crate::push::unpack(&staging.payload(), &dir).map_err(unpack_failure)?;
     let _ = std::fs::remove_file(staging.payload());
     Ok(dir)
+}
+
+fn unpack_failure(error: UnpackError) -> Failure {
+    match error {
+        UnpackError::Invalid(m) => failed(m),
+        // The server's disk, not the checkpoint: INTERNAL, which the trainer retries once space is freed.
+        UnpackError::Io(m) => Failure::internal(format!("the server could not store the upload: {m}")),
+    }
 }
 
 /// Loads the checkpoint at `dir` (or the hub id `spec`) for serving next to `serving`, with every check.
@@ -67,4 +71,17 @@ pub fn load_verified(
 pub fn rehome(model: &mut ServedModel, stored: &Path) -> Result<(), Failure> {
     model.critic.files = CheckpointFiles::from_dir(stored).map_err(|e| Failure::internal(e.to_string()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_answers_internal_and_a_bad_archive_failed_precondition() {
+        let disk = unpack_failure(UnpackError::Io("writing config.json: No space left on device".into()));
+        assert_eq!(disk.status.code(), tonic::Code::Internal);
+        let archive = unpack_failure(UnpackError::Invalid("the archive has no files".into()));
+        assert_eq!(archive.status.code(), tonic::Code::FailedPrecondition);
+    }
 }
