@@ -37,15 +37,8 @@ SUPPORTED_KUSTOMIZE_FIELDS = {"apiVersion", "kind", "resources", "images"}
 # Groups whose kinds the Kubernetes schemas cover (the core group has apiVersion "v1").
 CORE_GROUPS = {"", "apps", "batch", "policy", "autoscaling", "networking.k8s.io", "rbac.authorization.k8s.io",
                "storage.k8s.io", "scheduling.k8s.io", "coordination.k8s.io", "discovery.k8s.io"}
-# Serve keys the lead engineer is adding at the same time as these manifests (the contract in deploy/README.md).
-# They are accepted in the ConfigMap while src/config.rs does not declare them yet, and named in a note so the
-# list can go once they land.
-PENDING_SERVE_KEYS = {
-    "max_connection_age_s", "max_connection_age_grace_s", "http2_keepalive_interval_s",
-    "http2_keepalive_timeout_s", "log_format", "otlp_endpoint", "store_poll_s",
-}
 # SEEQ_* variables that are not config keys but are read by `seeq serve` all the same.
-EXTRA_SEEQ_ENV = {"SEEQ_CONFIG", "SEEQ_ROBOT_TOKENS"}
+EXTRA_SEEQ_ENV = {"SEEQ_CONFIG", "SEEQ_ROBOT_TOKENS", "SEEQ_LOG_FORMAT"}
 READINESS_SERVICES = {"", "seeq.v1.CriticService"}
 LIVENESS_SERVICE = "liveness"
 CONFIG_PATH = "/etc/seeq/seeq.toml"
@@ -81,10 +74,6 @@ def check(ok, msg):
     if not ok:
         fail(msg)
     return bool(ok)
-
-
-def note(msg):
-    print(f"deploy/validate: note: {msg}")
 
 
 def rid(res):
@@ -282,8 +271,6 @@ def effective_config(configmap_toml, env, declared, defaults):
     cfg = dict(defaults)
     cfg.update(configmap_toml)
     by_env = {v: k for k, v in declared.items()}
-    for var in PENDING_SERVE_KEYS:
-        by_env.setdefault("SEEQ_" + var.upper(), var)
     for name, value in env.items():
         if name in by_env:
             cfg[by_env[name]] = value
@@ -366,11 +353,7 @@ def check_variant(name, rendered, repo, declared, defaults, readme):
             fail(f"{where}: the mounted seeq.toml does not parse: {e}")
     known = set(declared) | set(defaults)
     for key in configmap_toml:
-        check(key in known or key in PENDING_SERVE_KEYS,
-              f"{where}: seeq.toml key {key!r} is not a serve key (the server rejects unknown keys)")
-    pending = sorted(k for k in configmap_toml if k in PENDING_SERVE_KEYS and k not in known)
-    if pending:
-        note(f"{where}: seeq.toml uses {pending}, not yet declared in src/config.rs (the contract's new keys)")
+        check(key in known, f"{where}: seeq.toml key {key!r} is not a serve key (the server rejects unknown keys)")
 
     env = {}
     for e in seeq.get("env") or []:
@@ -378,7 +361,7 @@ def check_variant(name, rendered, repo, declared, defaults, readme):
             env[e["name"]] = str(e["value"])
         elif e.get("name", "").startswith("SEEQ_"):
             fail(f"{where}: env {e.get('name')} uses valueFrom; this check cannot see its value")
-    known_env = set(declared.values()) | {"SEEQ_" + k.upper() for k in PENDING_SERVE_KEYS} | EXTRA_SEEQ_ENV
+    known_env = set(declared.values()) | EXTRA_SEEQ_ENV
     for var in env:
         if var.startswith("SEEQ_"):
             check(var in known_env, f"{where}: env {var} is not a serve setting")

@@ -102,6 +102,17 @@ where
     Ok(<Option<T> as serde::Deserialize>::deserialize(d)?.filter(|v| !v.is_empty()))
 }
 
+/// Which checkpoint `serve` loads at start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StartupCheckpoint {
+    /// The version last activated in the checkpoint store, if any (a restart keeps what was rolled out).
+    #[default]
+    Active,
+    /// `checkpoint` (or the demo), whatever the store says.
+    Configured,
+}
+
 layered_config! { ServeArgs => ServeConfig {
     /// gRPC listen address.
     grpc_addr: SocketAddr = "0.0.0.0:50051".parse().unwrap(), "SEEQ_GRPC_ADDR";
@@ -131,6 +142,12 @@ layered_config! { ServeArgs => ServeConfig {
     verify_timeout_s: u64 = 900, "SEEQ_VERIFY_TIMEOUT_S";
     /// Longest wait for in-flight requests on SIGTERM/SIGINT, in seconds.
     drain_timeout_s: u64 = 30, "SEEQ_DRAIN_TIMEOUT_S";
+    /// What a start serves: `active`, the version last activated in the checkpoint store (with the checkpoint
+    /// service on), else `checkpoint`; `configured`, always `checkpoint`.
+    startup_checkpoint: StartupCheckpoint = StartupCheckpoint::Active, "SEEQ_STARTUP_CHECKPOINT";
+    /// With the checkpoint service on: every this many seconds, follow the store's activated version (replicas
+    /// sharing one store converge on what any of them activated); 0 = never.
+    store_poll_s: u64 = 5, "SEEQ_STORE_POLL_S";
     /// A critic call (ScoreCandidates, DecodeSubtask, GetModelInfo) must be received and answered within this
     /// many seconds, whatever its own deadline (cuts bodies that never end).
     request_timeout_s: u64 = 30, "SEEQ_REQUEST_TIMEOUT_S";

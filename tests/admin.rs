@@ -4,15 +4,13 @@
 
 mod common;
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use candle_core::{Device, Tensor};
 use common::server::{free_port, TestServer};
-use common::{fixture_checkpoint, max_abs_diff, score_request, until, Fixture};
+use common::{fixture_checkpoint, max_abs_diff, score_request, shifted, until, variant, Fixture};
 use seeq::proto::v1 as pb;
 use seeq::proto::v1::checkpoint_service_client::CheckpointServiceClient;
 use seeq::proto::v1::push_checkpoint_request::Msg;
@@ -59,6 +57,21 @@ impl Admin {
         Self { server, store, fx: Fixture::load(), _dir: dir }
     }
 
+    /// Stops the server (SIGTERM, waits for it) and starts a new one on the same store and tokens, with `extra`.
+    async fn restart(&mut self, extra: &[&str]) {
+        self.server.terminate();
+        let _ = self.server.child.wait();
+        let token_file = self._dir.path().join("admin-token");
+        let mut args = vec![
+            "--admin-token-file",
+            token_file.to_str().unwrap(),
+            "--checkpoint-store",
+            self.store.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        self.server = TestServer::start(&fixture_checkpoint(), &args, &[("SEEQ_ROBOT_TOKENS", ROBOT)]).await;
+    }
+
     async fn admin(&self) -> CheckpointServiceClient<Channel> {
         CheckpointServiceClient::new(self.server.channel().await)
     }
@@ -97,38 +110,6 @@ fn auth<T>(message: T, token: Option<&str>) -> Request<T> {
 
 fn sha_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// A copy of the fixture checkpoint with its tensors and config.json edited.
-fn variant(
-    edit_tensors: impl FnOnce(&mut HashMap<String, Tensor>),
-    edit_config: impl FnOnce(&mut serde_json::Value),
-) -> tempfile::TempDir {
-    let dir = tempfile::tempdir().unwrap();
-    for entry in std::fs::read_dir(fixture_checkpoint()).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
-    }
-    let weights = dir.path().join("model.safetensors");
-    let mut tensors = candle_core::safetensors::load(&weights, &Device::Cpu).unwrap();
-    edit_tensors(&mut tensors);
-    candle_core::safetensors::save(&tensors, &weights).unwrap();
-    let config_path = dir.path().join("config.json");
-    let mut config: serde_json::Value = serde_json::from_slice(&std::fs::read(&config_path).unwrap()).unwrap();
-    edit_config(&mut config);
-    std::fs::write(&config_path, serde_json::to_vec_pretty(&config).unwrap()).unwrap();
-    dir
-}
-
-/// The fixture with `seeq.q_head.bias` moved by `delta`: every Q-value moves by exactly `delta`.
-fn shifted(delta: f32) -> tempfile::TempDir {
-    variant(
-        |t| {
-            let bias = t["seeq.q_head.bias"].clone();
-            t.insert("seeq.q_head.bias".into(), (bias + delta as f64).unwrap());
-        },
-        |_| {},
-    )
 }
 
 fn header(version: &str, sha256: &str, size: u64) -> pb::PushCheckpointRequest {
@@ -770,6 +751,36 @@ async fn sigterm_during_a_slow_verification_exits_promptly() {
     println!("exited {status} {:?} after SIGTERM", stopping.elapsed());
     assert!(status.success(), "{status}");
     assert!(!t.store.join("slow").exists());
+}
+
+/// What was rolled out survives a restart: the store records the activated version and a new process serves
+/// it; `--startup-checkpoint configured` serves the configured checkpoint instead; rolling back to the
+/// configured checkpoint clears the record.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_serves_the_version_last_activated() {
+    let mut t = Admin::start(&[]).await;
+    let (q0, _) = t.scored().await;
+    let good = push::archive_bytes(shifted(0.25).path()).unwrap();
+    let mut admin = t.admin().await;
+    push_messages(&mut admin, messages("step-1", &good)).await.expect("the push succeeds");
+    t.restart(&[]).await;
+    let (q, version) = t.scored().await;
+    assert_eq!(version, "step-1", "a restart serves the version last activated");
+    assert_q_moved(&q, &q0, 0.25);
+    assert_eq!(t.list().await.active_version, "step-1");
+
+    t.restart(&["--startup-checkpoint", "configured"]).await;
+    assert_eq!(t.scored().await.1, "checkpoint", "configured: the --checkpoint, whatever the store says");
+    // Activating from the store, then rolling back to the configured checkpoint, clears the record.
+    let mut admin = t.admin().await;
+    let to = |version: &str| auth(pb::ActivateCheckpointRequest { version: version.into() }, Some(ADMIN));
+    admin.activate_checkpoint(to("step-1")).await.expect("step-1 is in the store");
+    assert_eq!(t.scored().await.1, "step-1");
+    admin.activate_checkpoint(to("checkpoint")).await.expect("the previous model swaps back");
+    t.restart(&[]).await;
+    let (q, version) = t.scored().await;
+    assert_eq!(version, "checkpoint", "after a rollback to the configured checkpoint, a restart serves it");
+    assert!(max_abs_diff(&q, &q0) < 1e-6);
 }
 
 /// A power loss must never leave a version listed whose files are not on disk: every file of a pushed

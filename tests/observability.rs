@@ -73,7 +73,7 @@ async fn json_logs_are_json_lines_with_one_event_per_request() {
     assert_eq!(f["candidates"], candidates);
     assert_eq!(f["decode"], decode);
     assert_eq!(f["model_version"], version.as_str());
-    for timing in ["preprocess_ms", "engine_ms", "total_ms"] {
+    for timing in ["preprocess_ms", "engine_ms", "queue_ms", "compute_ms", "total_ms"] {
         assert!(f[timing].as_f64().is_some_and(|ms| ms >= 0.0), "{timing}: {ok}");
     }
     let bad = events_of(&events, "robot-bad");

@@ -3,10 +3,10 @@
 use std::panic::AssertUnwindSafe;
 use std::sync::mpsc::Receiver;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::batcher::Batcher;
-use super::{Backend, EngineConfig, EngineError, Heartbeat, Job};
+use super::{Backend, Done, EngineConfig, EngineError, Heartbeat, Job};
 
 /// Marks the backend thread dead when it ends, by a panic too (the watchdog reads it).
 struct AliveGuard(Arc<Heartbeat>);
@@ -60,23 +60,25 @@ fn run_batch<B: Backend>(batch: Vec<Job<B>>) {
     }
 }
 
-/// One job's reply channel, apart from its input.
-type Reply<B> = tokio::sync::oneshot::Sender<Result<<B as Backend>::Output, EngineError>>;
+/// One job's reply channel and how long it queued, apart from its input.
+type Reply<B> = (tokio::sync::oneshot::Sender<Result<Done<<B as Backend>::Output>, EngineError>>, Duration);
 
 fn run_group<B: Backend>(jobs: Vec<Job<B>>) {
     let model = jobs[0].model.clone();
     metrics::histogram!("seeq_batch_size_requests").record(jobs.len() as f64);
     let candidates: usize = jobs.iter().map(|j| j.cost.candidates).sum();
     metrics::histogram!("seeq_batch_size_candidates").record(candidates as f64);
-    let (inputs, replies): (Vec<B::Input>, Vec<Reply<B>>) = jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
-
     let started = Instant::now();
+    let (inputs, replies): (Vec<B::Input>, Vec<Reply<B>>) =
+        jobs.into_iter().map(|j| (j.input, (j.reply, started.duration_since(j.enqueued)))).unzip();
+
     let result = run_guarded(model.as_ref(), &inputs);
-    metrics::histogram!("seeq_inference_duration_seconds").record(started.elapsed().as_secs_f64());
+    let compute = started.elapsed();
+    metrics::histogram!("seeq_inference_duration_seconds").record(compute.as_secs_f64());
     match result {
         Ok(outputs) => {
-            for (reply, out) in replies.into_iter().zip(outputs) {
-                let _ = reply.send(Ok(out));
+            for ((reply, queued), output) in replies.into_iter().zip(outputs) {
+                let _ = reply.send(Ok(Done { output, queued, compute }));
             }
         }
         // Inputs are validated before they are queued, so a failing batch is a bug; rerun its jobs one by
@@ -84,10 +86,12 @@ fn run_group<B: Backend>(jobs: Vec<Job<B>>) {
         Err(message) if inputs.len() > 1 => {
             tracing::error!(%message, jobs = inputs.len(), "batch failed; retrying its jobs one at a time");
             metrics::counter!("seeq_batch_fallbacks_total").increment(1);
-            for (input, reply) in inputs.iter().zip(replies) {
+            for (input, (reply, queued)) in inputs.iter().zip(replies) {
                 // run_guarded answers exactly one output for one input.
-                let alone = run_guarded(model.as_ref(), std::slice::from_ref(input)).map(|mut out| out.remove(0));
-                let _ = reply.send(alone.map_err(|message| {
+                let alone = Instant::now();
+                let output = run_guarded(model.as_ref(), std::slice::from_ref(input)).map(|mut out| out.remove(0));
+                let compute = compute + alone.elapsed();
+                let _ = reply.send(output.map(|output| Done { output, queued, compute }).map_err(|message| {
                     tracing::error!(%message, "inference failed");
                     EngineError::Internal(message)
                 }));
@@ -95,7 +99,7 @@ fn run_group<B: Backend>(jobs: Vec<Job<B>>) {
         }
         Err(message) => {
             tracing::error!(%message, "inference failed");
-            for reply in replies {
+            for (reply, _) in replies {
                 let _ = reply.send(Err(EngineError::Internal(message.clone())));
             }
         }

@@ -47,6 +47,16 @@ pub struct JobCost {
     pub candidates: usize,
 }
 
+/// A job's output, with where its time went.
+#[derive(Debug)]
+pub struct Done<T> {
+    pub output: T,
+    /// From queueing to the start of its batch.
+    pub queued: Duration,
+    /// Its batch's compute (a job that failed in its batch and was rerun alone: both runs).
+    pub compute: Duration,
+}
+
 /// Batching limits.
 #[derive(Debug, Clone)]
 pub struct EngineConfig {
@@ -103,7 +113,7 @@ struct Job<B: Backend> {
     cost: JobCost,
     deadline: Option<Instant>,
     enqueued: Instant,
-    reply: oneshot::Sender<Result<B::Output, EngineError>>,
+    reply: oneshot::Sender<Result<Done<B::Output>, EngineError>>,
     /// Its place in the queue, given back when the batcher takes it.
     place: Option<Place>,
 }
@@ -256,7 +266,7 @@ impl<B: Backend> Admission<B> {
         model: Arc<B>,
         input: B::Input,
         deadline: Option<Instant>,
-    ) -> impl std::future::Future<Output = Result<B::Output, EngineError>> {
+    ) -> impl std::future::Future<Output = Result<Done<B::Output>, EngineError>> {
         let cost = model.cost(&input);
         let (reply, answer) = oneshot::channel();
         let job = Job { input, model, cost, deadline, enqueued: Instant::now(), reply, place: Some(self.place) };

@@ -80,7 +80,8 @@ type Answer = tokio::task::JoinHandle<Result<String, EngineError>>;
 
 fn submit(engine: &Engine<Fake>, model: &Arc<Fake>, input: Input, deadline: Option<Instant>) -> Answer {
     let admission = engine.admit().expect("admitted");
-    tokio::spawn(admission.submit(model.clone(), input, deadline))
+    let answer = admission.submit(model.clone(), input, deadline);
+    tokio::spawn(async move { answer.await.map(|done| done.output) })
 }
 
 /// Holds the backend thread inside a "gate" batch; returns its answer.

@@ -132,7 +132,9 @@ impl CriticApi {
             None => Ok(submitted.await),
         };
         log.engine = Some(queued.elapsed());
-        Ok((out??, request, model))
+        let done = out??;
+        (log.queue, log.compute) = (Some(done.queued), Some(done.compute));
+        Ok((done.output, request, model))
     }
 
     async fn decode(

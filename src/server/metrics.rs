@@ -220,6 +220,9 @@ pub struct RequestLog {
     pub preprocess: Option<Duration>,
     /// Time from queueing the job to its answer (queued + batched compute); logged as engine_ms.
     pub engine: Option<Duration>,
+    /// Of that, the wait for its batch (queue_ms) and the batch's compute (compute_ms).
+    pub queue: Option<Duration>,
+    pub compute: Option<Duration>,
     pub model_version: Option<String>,
 }
 
@@ -255,6 +258,8 @@ fn log_request(rpc: &str, log: &RequestLog, total: Option<Duration>, code: Code,
         decode = log.decode,
         preprocess_ms = log.preprocess.map(millis),
         engine_ms = log.engine.map(millis),
+        queue_ms = log.queue.map(millis),
+        compute_ms = log.compute.map(millis),
         total_ms = total.map(millis),
         status = code_name(code),
         reason,

@@ -20,7 +20,7 @@ use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
-use crate::config::{ServeConfig, ROBOT_TOKENS_ENV};
+use crate::config::{ServeConfig, StartupCheckpoint, ROBOT_TOKENS_ENV};
 use crate::engine::{BackendMonitor, Engine, ModelSlot, ServedModel};
 use crate::load::LoadedCritic;
 use crate::model::{Candidates, CriticInput};
@@ -36,11 +36,36 @@ pub fn checkpoint_loader(config: &ServeConfig) -> Loader {
     let config = config.clone();
     Box::new(move || {
         let device = config.device.open()?;
-        let mut critic = LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?;
+        let mut critic = match activated_version(&config) {
+            Some(dir) => match LoadedCritic::load(Some(&dir.display().to_string()), &device, config.dtype) {
+                Ok(critic) => {
+                    tracing::info!(dir = %dir.display(), "serving the version last activated in the checkpoint store");
+                    critic
+                }
+                Err(e) => {
+                    tracing::error!(
+                        dir = %dir.display(),
+                        "the version last activated cannot be loaded ({e}); serving the configured checkpoint"
+                    );
+                    LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?
+                }
+            },
+            None => LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?,
+        };
         critic.preprocessor = critic.preprocessor.with_limits(config.request_limits());
         let version = model_version(&critic);
         Ok(ServedModel { critic, version })
     })
+}
+
+/// The stored version to start from: the one last activated through the checkpoint service, unless
+/// `startup_checkpoint = "configured"` or the service is off.
+fn activated_version(config: &ServeConfig) -> Option<std::path::PathBuf> {
+    if config.startup_checkpoint != StartupCheckpoint::Active || config.admin_token_file.is_none() {
+        return None;
+    }
+    let store = admin::store::Store::new(config.checkpoint_store_dir());
+    store.active().map(|version| store.dir(&version))
 }
 
 /// The version a checkpoint is served under: `demo-<seed>` for the demo, a directory's name, or the hub id.

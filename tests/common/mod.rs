@@ -156,3 +156,35 @@ pub fn score_request(fx: &Fixture, name: &str, robot: &str) -> seeq::proto::v1::
         normalized: case.normalized,
     }
 }
+
+/// A copy of the fixture checkpoint with its tensors and config.json edited.
+pub fn variant(
+    edit_tensors: impl FnOnce(&mut HashMap<String, Tensor>),
+    edit_config: impl FnOnce(&mut serde_json::Value),
+) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(fixture_checkpoint()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+    }
+    let weights = dir.path().join("model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&weights, &Device::Cpu).unwrap();
+    edit_tensors(&mut tensors);
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    let config_path = dir.path().join("config.json");
+    let mut config: serde_json::Value = serde_json::from_slice(&std::fs::read(&config_path).unwrap()).unwrap();
+    edit_config(&mut config);
+    std::fs::write(&config_path, serde_json::to_vec_pretty(&config).unwrap()).unwrap();
+    dir
+}
+
+/// The fixture with `seeq.q_head.bias` moved by `delta`: every Q-value moves by exactly `delta`.
+pub fn shifted(delta: f32) -> tempfile::TempDir {
+    variant(
+        |t| {
+            let bias = t["seeq.q_head.bias"].clone();
+            t.insert("seeq.q_head.bias".into(), (bias + delta as f64).unwrap());
+        },
+        |_| {},
+    )
+}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import ipaddress
 import random
 import time
 from collections.abc import Mapping, Sequence
@@ -140,10 +141,90 @@ def make_candidates(candidates: Any) -> pb.ActionCandidates:
     return pb.ActionCandidates(count=count, steps=steps, dims=dims, values=array.ravel().tolist())
 
 
+# gRPC target schemes passed through as they are, each balanced round-robin ("unix:" and the rest stay as today).
+_BALANCED_SCHEMES = ("dns:", "ipv4:", "ipv6:")
+
+
+@dataclasses.dataclass(frozen=True)
+class ChannelTarget:
+    """How `CriticClient` reaches the critic: the gRPC target, whether it is balanced round-robin over several
+    addresses, the :authority to send (a static list has none of its own), and whether an https:// asked TLS."""
+
+    target: str
+    balanced: bool
+    authority: str | None
+    tls: bool
+
+
+def _split_host_port(address: str) -> tuple[str, str]:
+    if address.startswith("["):
+        host, sep, port = address[1:].partition("]:")
+    else:
+        host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"critic address {address!r}: expected host:port ([v6addr]:port for IPv6)")
+    return host, port
+
+
+def channel_target(target: str | Sequence[str]) -> ChannelTarget:
+    """Parses what `CriticClient` accepts: "host:port"; several, comma-separated or as a list of strings, of IP
+    addresses ("127.0.0.1:5001,127.0.0.2:5001", "[::1]:5001,..."), made a static `ipv4:`/`ipv6:` list balanced
+    round-robin; or one gRPC target with a resolver ("dns:///critic.internal:50051", every address the name
+    resolves to, re-resolved as connections drop), also balanced round-robin. An "http://" or "https://"
+    prefix (TLS) may precede each host:port. Several host names cannot be a static list: use one dns:/// name
+    that resolves to all the replicas."""
+    if isinstance(target, str):
+        stripped = target.strip()
+        if stripped.startswith(_BALANCED_SCHEMES):
+            entries = [stripped]
+        else:
+            entries = [e.strip() for e in stripped.split(",")]
+    else:
+        entries = [str(e).strip() for e in target]
+    if not entries or any(not e for e in entries):
+        raise ValueError(f"critic target {target!r}: an empty address")
+    tls = False
+    addresses = []
+    for entry in entries:
+        if entry.startswith("https://"):
+            entry, tls = entry[len("https://") :], True
+        elif entry.startswith("http://"):
+            entry = entry[len("http://") :]
+        addresses.append(entry.rstrip("/"))
+    if len(addresses) == 1:
+        address = addresses[0]
+        if address.startswith(_BALANCED_SCHEMES):
+            authority = None
+            if address.startswith(("ipv4:", "ipv6:")):
+                # A static list's target is no authority (a comma in :authority is refused by the server).
+                first = address.split(":", 1)[1].split(",")[0]
+                authority = first
+            return ChannelTarget(address, True, authority, tls)
+        return ChannelTarget(address, False, None, tls)
+    families = set()
+    for address in addresses:
+        if address.startswith(_BALANCED_SCHEMES) or "://" in address:
+            raise ValueError(f"critic address {address!r}: a list takes host:port entries only")
+        host, _ = _split_host_port(address)
+        try:
+            families.add(ipaddress.ip_address(host).version)
+        except ValueError:
+            raise ValueError(
+                f"critic address {address!r}: several addresses must be IP addresses; for host names use one "
+                f"'dns:///NAME:PORT' whose name resolves to every replica"
+            ) from None
+    if len(families) > 1:
+        raise ValueError(f"critic target {target!r}: mixes IPv4 and IPv6 addresses; list one family")
+    scheme = "ipv4" if families == {4} else "ipv6"
+    return ChannelTarget(f"{scheme}:{','.join(addresses)}", True, addresses[0], tls)
+
+
 class CriticClient:
     """A client of one critic server. Thread-safe; share one per process.
 
-    target: "host:port" ("https://host:port" turns TLS on).
+    target: "host:port" ("https://host:port" turns TLS on); or several replicas, balanced round-robin:
+        IP addresses comma-separated or as a list ("10.0.0.1:50051,10.0.0.2:50051", ["10.0.0.1:50051", ...]),
+        or "dns:///critic.internal:50051" (every address the name resolves to). See `channel_target`.
     tls / root_certificates / tls_server_name: TLS, with the system's roots or these PEM roots, and the name
         to check in the server's certificate when it differs from the host.
     token: bearer token for servers with robot auth on (sent as `authorization: Bearer <token>`).
@@ -153,7 +234,7 @@ class CriticClient:
 
     def __init__(
         self,
-        target: str,
+        target: str | Sequence[str],
         *,
         tls: bool = False,
         root_certificates: bytes | None = None,
@@ -163,11 +244,10 @@ class CriticClient:
         retries: RetryPolicy | int = RetryPolicy(),
         options: list[tuple[str, Any]] | None = None,
     ):
-        if target.startswith("https://"):
-            target, tls = target[len("https://") :], True
-        elif target.startswith("http://"):
-            target = target[len("http://") :]
+        parsed = channel_target(target)
+        target, tls = parsed.target, tls or parsed.tls
         self.target = target
+        self.balanced = parsed.balanced
         self.timeout = timeout
         self.retry = retries if isinstance(retries, RetryPolicy) else RetryPolicy(retries=int(retries))
         self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
@@ -182,6 +262,12 @@ class CriticClient:
         ]
         if tls_server_name:
             opts.append(("grpc.ssl_target_name_override", tls_server_name))
+        if parsed.balanced:
+            # Spread calls over every replica; connections the server ends (GOAWAY at its max connection age,
+            # a replica leaving) are remade, to replicas that joined since included.
+            opts.append(("grpc.lb_policy_name", "round_robin"))
+        if parsed.authority and not any(k == "grpc.default_authority" for k, _ in options or []):
+            opts.append(("grpc.default_authority", parsed.authority))
         opts.extend(options or [])
         if tls or root_certificates is not None:
             credentials = grpc.ssl_channel_credentials(root_certificates=root_certificates)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import signal
 import socket
 import struct
 import subprocess
@@ -62,7 +63,9 @@ class SeeqServer:
         env: dict[str, str] | None = None,
         grpc_port: int | None = None,
         tls_ca: bytes | None = None,
+        host: str = "127.0.0.1",
     ):
+        self.host = host
         self.checkpoint = checkpoint
         self.args = list(args)
         self.env = env or {}
@@ -72,7 +75,7 @@ class SeeqServer:
 
     @property
     def target(self) -> str:
-        return f"127.0.0.1:{self.grpc_port}"
+        return f"{self.host}:{self.grpc_port}"
 
     def start(self, wait: bool = True) -> "SeeqServer":
         for _ in range(5):
@@ -125,6 +128,12 @@ class SeeqServer:
                 total += float(line.rsplit(" ", 1)[1])
         return total
 
+    def terminate(self, timeout: float = 30.0) -> int:
+        """SIGTERM (drain, then exit), and waits for the exit; returns the exit status."""
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=timeout)
+
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
@@ -135,6 +144,21 @@ class SeeqServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def start_replicas(hosts: list[str], args: list[str] | tuple[str, ...] = (), tries: int = 5) -> list[SeeqServer]:
+    """One `seeq serve` per loopback host (127.0.0.2 ...: Linux routes all of 127/8 to lo), all on the same
+    free gRPC port, each with its own metrics port; waits until every one is SERVING (a port taken: retry)."""
+    for _ in range(tries):
+        port = free_port()
+        replicas = [SeeqServer(args=args, grpc_port=port, host=h) for h in hosts]
+        for r in replicas:
+            r.start(wait=False)
+        if all(r.wait_serving() for r in replicas):
+            return replicas
+        for r in replicas:
+            r.stop()
+    raise RuntimeError(f"{len(hosts)} replicas did not start after {tries} tries")
 
 
 def load_safetensors(path: pathlib.Path) -> dict[str, np.ndarray]:

@@ -51,7 +51,3 @@ data:
     # terminationGracePeriodSeconds must exceed preStop sleep + this (validated).
     drain_timeout_s = 30
 
-    # One JSON object per line, for the cluster's log collector. otlp_endpoint (e.g.
-    # "http://otel-collector.observability:4317") turns on trace export; empty = off.
-    log_format = "json"
-    otlp_endpoint = ""

@@ -80,6 +80,9 @@ spec:
               value: bf16
             - name: RUST_LOG
               value: info
+            # One JSON object per line, for the cluster's log collector.
+            - name: SEEQ_LOG_FORMAT
+              value: json
           ports:
             - name: grpc
               containerPort: 50051

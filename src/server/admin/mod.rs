@@ -83,6 +83,8 @@ pub struct AdminConfig {
     pub verify_timeout: Duration,
     pub limits: crate::preprocess::RequestLimits,
     pub dtype: Precision,
+    /// How often to follow the store's activated version; None: never.
+    pub store_poll: Option<Duration>,
 }
 
 impl AdminConfig {
@@ -94,6 +96,7 @@ impl AdminConfig {
             verify_timeout: Duration::from_secs(config.verify_timeout_s.max(1)),
             limits: config.request_limits(),
             dtype: config.dtype,
+            store_poll: (config.store_poll_s > 0).then(|| Duration::from_secs(config.store_poll_s)),
         }
     }
 }
@@ -110,11 +113,23 @@ pub fn service(
     let auth = AdminAuth::new(robot, admin);
     let store = Store::new(config.store.clone());
     if auth.configured {
-        store.prepare()?;
+        // A staging directory older than a push's whole time budget belongs to no push in progress.
+        store.prepare(config.upload_timeout + config.verify_timeout)?;
     }
-    let api = CheckpointApi {
-        inner: Arc::new(Inner { config, store, slot, state: Mutex::default(), busy: Mutex::default(), shutting_down }),
-    };
+    let follow = config.store_poll.filter(|_| auth.configured);
+    let inner = Arc::new(Inner {
+        config,
+        store,
+        slot,
+        state: Mutex::default(),
+        busy: Mutex::default(),
+        shutting_down,
+        follow_failed: Mutex::default(),
+    });
+    if let Some(every) = follow {
+        tokio::spawn(follow_store(inner.clone(), every));
+    }
+    let api = CheckpointApi { inner };
     // Chunks of up to MAX_CHUNK_BYTES plus framing.
     let server = CheckpointServiceServer::new(api).max_decoding_message_size(MAX_CHUNK_BYTES + (64 << 10));
     Ok(InterceptedService::new(server, auth))
@@ -138,6 +153,8 @@ struct Inner {
     busy: Mutex<Option<String>>,
     /// Becomes true when the server starts draining: a push still uploading or verifying is given up.
     shutting_down: watch::Receiver<bool>,
+    /// The activated version the store follower last failed to load (not retried until the record changes).
+    follow_failed: Mutex<Option<String>>,
 }
 
 /// Clears [`Inner::busy`] when the push or activation ends, however it ends.
@@ -227,8 +244,18 @@ impl Inner {
         Ok(model)
     }
 
-    /// Makes `model` current and keeps the one it replaces for rollback. Returns the replaced version.
-    fn activate(&self, model: Arc<ServedModel>) -> Option<String> {
+    /// Makes `model` current and keeps the one it replaces for rollback. Returns the replaced version. The
+    /// store records the activation first, so that a restart serves what was rolled out; if that record cannot
+    /// be written, nothing changes.
+    fn activate(&self, model: Arc<ServedModel>) -> Result<Option<String>, Failure> {
+        self.store
+            .set_active(&model.version)
+            .map_err(|e| Failure::internal(format!("recording the activation in the checkpoint store: {e}")))?;
+        Ok(self.swap_in(model))
+    }
+
+    /// Makes `model` current (without recording it) and keeps the one it replaces for rollback.
+    fn swap_in(&self, model: Arc<ServedModel>) -> Option<String> {
         let mut state = self.state();
         let old = self.slot.swap(model.clone());
         super::metrics::set_model_info(
@@ -245,6 +272,51 @@ impl Inner {
         tracing::info!(version = %model.version, previous = ?old_version, "checkpoint activated");
         super::log_lineage(&model);
         old_version
+    }
+
+    /// One look at the store: if it names an activated version other than the serving one (another replica
+    /// activated it), load it with every check and swap it in. Skipped while a push or activation runs here.
+    async fn follow_once(self: &Arc<Self>) {
+        let Some(version) = self.store.active() else { return };
+        let Ok(serving) = self.current() else { return };
+        let failed = self.follow_failed.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        if serving.version == version || failed.as_deref() == Some(version.as_str()) {
+            return;
+        }
+        let Ok(busy) = self.begin(format!("following the checkpoint store to version {version}")) else { return };
+        let inner = self.clone();
+        let v = version.clone();
+        let loaded = tokio::task::spawn_blocking(move || {
+            let (spec, label) = (inner.store.dir(&v).display().to_string(), format!("<version {v}>"));
+            let model =
+                super::metrics::timed_load(|| verify::load_verified(&spec, &label, &serving, &v, &inner.config));
+            drop(busy);
+            model
+        })
+        .await;
+        match loaded {
+            Ok(Ok(model)) => {
+                tracing::info!(%version, "following the checkpoint store: another replica activated this version");
+                self.swap_in(Arc::new(model));
+            }
+            Ok(Err(f)) => {
+                tracing::error!(%version, error = %f.status.message(), "cannot serve the store's activated version");
+                *self.follow_failed.lock().unwrap_or_else(|e| e.into_inner()) = Some(version);
+            }
+            Err(e) => tracing::error!(%version, "loading the store's activated version panicked: {e}"),
+        }
+    }
+}
+
+/// Follows the store's activated version every `every`, until the server drains.
+async fn follow_store(inner: Arc<Inner>, every: Duration) {
+    let mut ticks = tokio::time::interval(every);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = ticks.tick() => inner.follow_once().await,
+            () = inner.shutdown() => return,
+        }
     }
 }
 
@@ -330,7 +402,7 @@ impl CheckpointApi {
             if header.stage_only {
                 tracing::info!(version = %reply.version, "checkpoint verified and stored (not activated)");
             } else {
-                reply.previous_version = inner.activate(Arc::new(model)).unwrap_or_default();
+                reply.previous_version = inner.activate(Arc::new(model))?.unwrap_or_default();
                 reply.activated = true;
             }
             Ok(reply)
@@ -397,7 +469,7 @@ impl CheckpointApi {
             (state.previous.clone().filter(|p| p.version == version), state.sources.get(&version).cloned())
         };
         if let Some(model) = previous {
-            let replaced = inner.activate(model).unwrap_or_default();
+            let replaced = inner.activate(model)?.unwrap_or_default();
             return Ok(pb::ActivateCheckpointResponse {
                 version,
                 previous_version: replaced,
@@ -427,7 +499,7 @@ impl CheckpointApi {
             })
             .await
             .map_err(|e| Failure::internal(format!("loading panicked: {e}")))??;
-            let replaced = inner.activate(Arc::new(model)).unwrap_or_default();
+            let replaced = inner.activate(Arc::new(model))?.unwrap_or_default();
             Ok(pb::ActivateCheckpointResponse { version, previous_version: replaced, loaded_from_store: true })
         });
         task.await.map_err(|e| Failure::internal(format!("activation task failed: {e}")))?

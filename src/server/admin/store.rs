@@ -10,6 +10,28 @@ use crate::push::{validate_version, MARKER_FILE};
 
 /// Staging area for pushes in flight.
 pub const STAGING_DIR: &str = ".staging";
+/// The record of the activated version, so that a restart serves it.
+pub const ACTIVE_FILE: &str = "active.json";
+
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct ActiveRecord {
+    version: String,
+    activated_unix_ms: i64,
+}
+
+/// This machine's name (a pod's name under Kubernetes), for naming staging directories.
+fn host_name() -> String {
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_default();
+    let name: String = name.trim().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').collect();
+    if name.is_empty() {
+        "host".into()
+    } else {
+        name
+    }
+}
 
 /// What a stored version's [`MARKER_FILE`] says: what was pushed, and when.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -47,16 +69,25 @@ impl Store {
         Self { root }
     }
 
-    /// Creates the store if needed and removes the staging directories of an earlier process's interrupted
-    /// pushes.
-    pub fn prepare(&self) -> anyhow::Result<()> {
+    /// Creates the store if needed and removes the staging directories of interrupted pushes: those of
+    /// processes of this host that are gone, and any older than `stale_after` (replicas may share the store,
+    /// so a younger one of another host may be a push in progress there).
+    pub fn prepare(&self, stale_after: std::time::Duration) -> anyhow::Result<()> {
         let staging = self.root.join(STAGING_DIR);
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging)
-                .map_err(|e| anyhow::anyhow!("clearing the staging directory {}: {e}", staging.display()))?;
-        }
         std::fs::create_dir_all(&staging)
             .map_err(|e| anyhow::anyhow!("creating the checkpoint store {}: {e}", self.root.display()))?;
+        let host = host_name();
+        for entry in std::fs::read_dir(&staging)?.filter_map(|e| e.ok()) {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let mut owner = name.splitn(3, '.');
+            let (owner_host, owner_pid) = (owner.next().unwrap_or_default(), owner.next().unwrap_or_default());
+            let gone = owner_host == host && !Path::new("/proc").join(owner_pid).exists();
+            let age = entry.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok());
+            if gone || age.is_none_or(|a| a > stale_after) {
+                std::fs::remove_dir_all(entry.path())
+                    .map_err(|e| anyhow::anyhow!("clearing {}: {e}", entry.path().display()))?;
+            }
+        }
         Ok(())
     }
 
@@ -80,6 +111,29 @@ impl Store {
         serde_json::from_str::<PushRecord>(&text).ok().filter(|r| r.version == version)
     }
 
+    /// The version last activated, if it is (still) a stored version.
+    pub fn active(&self) -> Option<String> {
+        let text = std::fs::read_to_string(self.root.join(ACTIVE_FILE)).ok()?;
+        let record: ActiveRecord = serde_json::from_str(&text).ok()?;
+        self.record(&record.version).map(|r| r.version)
+    }
+
+    /// Records `version` as the active one (atomically and durably), or, for a model that is not in the store
+    /// (the configured checkpoint), clears the record so that a restart serves the configured one.
+    pub fn set_active(&self, version: &str) -> std::io::Result<()> {
+        let path = self.root.join(ACTIVE_FILE);
+        if self.record(version).is_none() {
+            return match std::fs::remove_file(&path) {
+                Ok(()) => crate::durable::sync_dir(&self.root),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+                Err(e) => Err(e),
+            };
+        }
+        let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0);
+        let record = ActiveRecord { version: version.to_string(), activated_unix_ms: now };
+        crate::durable::write_file(&path, &serde_json::to_vec_pretty(&record)?)
+    }
+
     /// Every stored version, by push time.
     pub fn versions(&self) -> Vec<PushRecord> {
         let Ok(dir) = std::fs::read_dir(&self.root) else { return Vec::new() };
@@ -95,7 +149,9 @@ impl Store {
 
     /// A fresh staging directory for a push of `version`, removed when dropped.
     pub fn stage(&self, version: &str) -> std::io::Result<Staging> {
-        let root = self.root.join(STAGING_DIR).join(format!("{version}.{:016x}", rand::random::<u64>()));
+        // `<host>.<pid>.<version>.<nonce>`: whose push it is, for `prepare` on a shared store.
+        let name = format!("{}.{}.{version}.{:016x}", host_name(), std::process::id(), rand::random::<u64>());
+        let root = self.root.join(STAGING_DIR).join(name);
         std::fs::create_dir_all(&root)?;
         Ok(Staging { root })
     }
@@ -151,7 +207,7 @@ mod tests {
     fn a_committed_version_is_listed_and_a_directory_without_a_record_is_not() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::new(dir.path().join("store"));
-        store.prepare().unwrap();
+        store.prepare(std::time::Duration::from_secs(3600)).unwrap();
         let staging = store.stage("v1").unwrap();
         std::fs::create_dir_all(staging.checkpoint()).unwrap();
         std::fs::write(staging.checkpoint().join("config.json"), "{}").unwrap();
@@ -172,14 +228,26 @@ mod tests {
     }
 
     #[test]
-    fn preparing_clears_interrupted_pushes() {
+    fn preparing_clears_interrupted_pushes_and_keeps_other_replicas_pushes_in_progress() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::new(dir.path().to_path_buf());
-        store.prepare().unwrap();
-        let staging = store.stage("v2").unwrap();
-        std::mem::forget(staging); // a crash: the directory stays
-        assert_eq!(std::fs::read_dir(dir.path().join(STAGING_DIR)).unwrap().count(), 1);
-        store.prepare().unwrap();
-        assert_eq!(std::fs::read_dir(dir.path().join(STAGING_DIR)).unwrap().count(), 0);
+        let hour = std::time::Duration::from_secs(3600);
+        store.prepare(hour).unwrap();
+        let staging = dir.path().join(STAGING_DIR);
+        let mine = store.stage("v1").unwrap(); // this (live) process's push in progress
+        let crashed = staging.join(format!("{}.999999999.v2.00", host_name())); // a process of this host, gone
+        let other = staging.join("another-replica.1.v3.00"); // another host's push, young
+        for d in [&crashed, &other] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        store.prepare(hour).unwrap();
+        let left: std::collections::BTreeSet<String> =
+            std::fs::read_dir(&staging).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        assert_eq!(left.len(), 2, "{left:?}");
+        assert!(!crashed.exists() && other.exists(), "{left:?}");
+        // Older than a push's time budget: nobody's push in progress.
+        store.prepare(std::time::Duration::ZERO).unwrap();
+        assert_eq!(std::fs::read_dir(&staging).unwrap().count(), 0);
+        drop(mine);
     }
 }

@@ -1,0 +1,155 @@
+"""Several replicas: the client balances round-robin over a list of addresses (or a dns:/// name), picks up a
+replica that starts late, and rides out one that stops (SIGTERM) without failing a call.
+
+The replicas are real `seeq serve` processes on 127.0.0.1, .2, .3 (all of 127/8 is loopback on Linux), on the
+same port, with `--max-connection-age-s 2` as a fleet would run them."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from seeq_server import SeeqServer, start_replicas
+
+from seeq_client import CriticClient, RetryPolicy
+from seeq_client.client import channel_target
+
+FLEET_ARGS = ["--max-connection-age-s", "2", "--max-connection-age-grace-s", "1"]
+HOSTS = ["127.0.0.1", "127.0.0.2", "127.0.0.3"]
+
+
+def served(server: SeeqServer) -> float:
+    return server.metric("seeq_requests_total", 'rpc="GetModelInfo"', 'outcome="ok"')
+
+
+@pytest.fixture()
+def replicas():
+    started = start_replicas(HOSTS, FLEET_ARGS)
+    yield started
+    for r in started:
+        r.stop()
+
+
+class Load:
+    """`threads` threads calling model_info() in a loop until stopped; counts successes and keeps failures."""
+
+    def __init__(self, client: CriticClient, threads: int = 4):
+        self.client = client
+        self.ok = 0
+        self.failures: list[BaseException] = []
+        self.lock = threading.Lock()
+        self.stopping = threading.Event()
+        self.threads = [threading.Thread(target=self.run, daemon=True) for _ in range(threads)]
+
+    def run(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                self.client.model_info()
+                with self.lock:
+                    self.ok += 1
+            except Exception as exc:  # noqa: BLE001 - every failure is counted
+                with self.lock:
+                    self.failures.append(exc)
+            time.sleep(0.002)
+
+    def __enter__(self) -> "Load":
+        for t in self.threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stopping.set()
+        for t in self.threads:
+            t.join(timeout=30)
+
+
+def wait_until(predicate, timeout: float) -> float:
+    """Seconds until `predicate()` held; fails after `timeout`."""
+    start = time.monotonic()
+    while not predicate():
+        if time.monotonic() - start > timeout:
+            pytest.fail(f"not within {timeout} s")
+        time.sleep(0.05)
+    return time.monotonic() - start
+
+
+# -- parsing the target --------------------------------------------------------------------------------------
+
+
+def test_the_accepted_target_forms() -> None:
+    one = channel_target("localhost:50051")
+    assert (one.target, one.balanced, one.authority, one.tls) == ("localhost:50051", False, None, False)
+    assert channel_target("https://critic:443").tls
+    listed = channel_target("127.0.0.1:5001, 127.0.0.2:5001")
+    assert (listed.target, listed.balanced, listed.authority) == ("ipv4:127.0.0.1:5001,127.0.0.2:5001", True, "127.0.0.1:5001")
+    assert channel_target(["127.0.0.1:5001", "127.0.0.2:5001"]) == listed
+    assert channel_target(["https://10.0.0.1:5001", "https://10.0.0.2:5001"]).tls
+    v6 = channel_target("[::1]:5001,[fe80::1]:5001")
+    assert v6.target == "ipv6:[::1]:5001,[fe80::1]:5001" and v6.authority == "[::1]:5001"
+    dns = channel_target("dns:///critic.internal:50051")
+    assert (dns.target, dns.balanced, dns.authority) == ("dns:///critic.internal:50051", True, None)
+    assert channel_target("ipv4:127.0.0.1:1,127.0.0.2:1").authority == "127.0.0.1:1"
+    with pytest.raises(ValueError, match="dns:///"):
+        channel_target("critic-a:5001,critic-b:5001")
+    with pytest.raises(ValueError, match="mixes"):
+        channel_target("127.0.0.1:5001,[::1]:5001")
+    with pytest.raises(ValueError, match="empty"):
+        channel_target("127.0.0.1:5001,")
+    with pytest.raises(ValueError, match="host:port"):
+        channel_target("127.0.0.1,127.0.0.2")
+
+
+# -- real replicas -------------------------------------------------------------------------------------------
+
+
+def test_calls_spread_over_every_replica(replicas) -> None:
+    target = ",".join(r.target for r in replicas)
+    with CriticClient(target, timeout=10) as c:
+        for _ in range(300):
+            c.model_info()
+    counts = [served(r) for r in replicas]
+    assert sum(counts) == 300, counts
+    # Round-robin: each replica gets about a third, not one of them all.
+    assert all(n >= 50 for n in counts), counts
+
+
+def test_a_list_of_strings_and_a_dns_target_work() -> None:
+    with SeeqServer(args=FLEET_ARGS) as s:
+        with CriticClient([s.target], timeout=10) as c:
+            assert c.model_info().model_version
+        # localhost resolves to 127.0.0.1 (and maybe ::1, not listened on: round-robin skips it).
+        with CriticClient(f"dns:///localhost:{s.grpc_port}", timeout=10) as c:
+            assert c.balanced
+            for _ in range(20):
+                c.model_info()
+        assert served(s) >= 21
+
+
+def test_a_listed_replica_that_starts_late_gets_traffic_within_seconds(replicas) -> None:
+    late = SeeqServer(args=FLEET_ARGS, grpc_port=replicas[0].grpc_port, host="127.0.0.4")
+    target = ",".join([*(r.target for r in replicas), late.target])
+    try:
+        with CriticClient(target, timeout=10) as c, Load(c) as load:
+            wait_until(lambda: load.ok >= 100, 20)
+            late.start()
+            took = wait_until(lambda: served(late) > 0, 5)
+            before = load.ok
+            wait_until(lambda: load.ok >= before + 100, 20)
+        assert load.failures == []
+        assert served(late) > 0, f"the late replica got nothing ({took:.1f} s)"
+        assert all(served(r) > 0 for r in replicas)
+    finally:
+        late.stop()
+
+
+def test_stopping_a_replica_under_load_fails_no_call(replicas) -> None:
+    target = ",".join(r.target for r in replicas)
+    with CriticClient(target, timeout=10, retries=RetryPolicy(retries=5)) as c, Load(c) as load:
+        wait_until(lambda: load.ok >= 150, 20)
+        assert replicas[1].terminate() == 0
+        stopped_at = load.ok
+        wait_until(lambda: load.ok >= stopped_at + 200, 20)
+    assert load.failures == [], load.failures[:3]
+    assert served(replicas[0]) > 0 and served(replicas[2]) > 0
