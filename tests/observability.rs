@@ -170,6 +170,20 @@ async fn a_running_server_exports_build_model_load_checkpoint_and_process_metric
     assert!(server.metric("process_max_fds", &[]) >= server.metric("process_open_fds", &[]));
     assert_eq!(server.health_of("liveness").await, Some(ServingStatus::Serving));
     assert_eq!(server.health_of("").await, Some(ServingStatus::Serving));
+
+    // Every metric the Grafana dashboard queries is exported by this server, which has now scored, decoded,
+    // pushed and activated (histograms as their _count series).
+    let listed = std::process::Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/docker/grafana/metrics_in_dashboard.py"))
+        .output()
+        .expect("python3 runs the dashboard's metric lister");
+    assert!(listed.status.success(), "{}", String::from_utf8_lossy(&listed.stderr));
+    let queried: Vec<String> = String::from_utf8(listed.stdout).unwrap().lines().map(String::from).collect();
+    assert!(queried.len() >= 10, "the dashboard queries only {queried:?}");
+    let text = server.metrics();
+    let missing: Vec<&String> =
+        queried.iter().filter(|m| !exported(&text, m) && !exported(&text, &format!("{m}_count"))).collect();
+    assert!(missing.is_empty(), "the dashboard queries metrics this server does not export: {missing:?}");
 }
 
 /// The next status on a health watch stream, within 15 s.

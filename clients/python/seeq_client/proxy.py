@@ -186,7 +186,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description="An openpi policy server that steers another one (--policy) with the SeeQ critic (--critic).",
     )
     p.add_argument("--policy", required=True, help="the openpi policy server, ws://HOST:PORT")
-    p.add_argument("--critic", required=True, help="the critic's gRPC address, HOST:PORT (https://HOST:PORT: TLS)")
+    p.add_argument(
+        "--critic",
+        required=True,
+        help="the critic's gRPC address, HOST:PORT (https://HOST:PORT: TLS); several replicas, balanced round-robin: "
+        "IP:PORT,IP:PORT,... or dns:///NAME:PORT (every address NAME resolves to)",
+    )
     p.add_argument(
         "--action-space",
         choices=list(ACTION_SPACES),

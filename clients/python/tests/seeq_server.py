@@ -70,6 +70,8 @@ class SeeqServer:
         self.args = list(args)
         self.env = env or {}
         self.fixed_port = grpc_port
+        if grpc_port is not None:
+            self.grpc_port = grpc_port
         self.tls_ca = tls_ca
         self.proc: subprocess.Popen | None = None
 

@@ -146,10 +146,36 @@ def test_a_listed_replica_that_starts_late_gets_traffic_within_seconds(replicas)
 
 def test_stopping_a_replica_under_load_fails_no_call(replicas) -> None:
     target = ",".join(r.target for r in replicas)
-    with CriticClient(target, timeout=10, retries=RetryPolicy(retries=5)) as c, Load(c) as load:
-        wait_until(lambda: load.ok >= 150, 20)
+    with CriticClient(target, timeout=10, retries=RetryPolicy()) as c, Load(c) as load:  # the default policy
+        wait_until(lambda: load.ok >= 150 and served(replicas[1]) > 0, 20)
         assert replicas[1].terminate() == 0
         stopped_at = load.ok
-        wait_until(lambda: load.ok >= stopped_at + 200, 20)
+        # Past the 2 s max connection age: the remaining replicas' GOAWAYs and reconnections too.
+        time.sleep(3)
+        assert load.ok >= stopped_at + 200
     assert load.failures == [], load.failures[:3]
     assert served(replicas[0]) > 0 and served(replicas[2]) > 0
+
+
+def test_connections_recycled_at_max_age_fail_no_call(replicas) -> None:
+    target = ",".join(r.target for r in replicas)
+    with CriticClient(target, timeout=10) as c, Load(c) as load:
+        time.sleep(5)  # two and a half connection ages: every connection gets a GOAWAY and is remade
+        assert load.ok > 300
+    assert load.failures == [], load.failures[:3]
+    assert served(replicas[0]) > 0 and served(replicas[2]) > 0
+
+
+def test_the_steering_proxy_balances_over_the_listed_critics(replicas, fx, tmp_path) -> None:
+    from fake_policy import PolicyServer, RandomPolicy
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from test_proxy import robot_obs, steer_proxy
+
+    critics = ",".join(r.target for r in replicas)
+    with PolicyServer(RandomPolicy(horizon=8)) as policy:
+        with steer_proxy(policy.uri, critics, tmp_path, "--num-candidates", "2", "--decode-every", "1") as proxy:
+            robot = WebsocketClientPolicy("127.0.0.1", proxy.port)
+            for _ in range(9):
+                assert robot.infer(robot_obs(fx))["q_values"].shape == (2,)
+    scored = [r.metric("seeq_requests_total", 'rpc="ScoreCandidates"', 'outcome="ok"') for r in replicas]
+    assert sum(scored) == 9 and all(n > 0 for n in scored), scored
