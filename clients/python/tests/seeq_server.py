@@ -148,12 +148,15 @@ class SeeqServer:
         self.stop()
 
 
-def start_replicas(hosts: list[str], args: list[str] | tuple[str, ...] = (), tries: int = 5) -> list[SeeqServer]:
+def start_replicas(
+    hosts: list[str], args: list[str] | tuple[str, ...] = (), tries: int = 5, **kwargs
+) -> list[SeeqServer]:
     """One `seeq serve` per loopback host (127.0.0.2 ...: Linux routes all of 127/8 to lo), all on the same
-    free gRPC port, each with its own metrics port; waits until every one is SERVING (a port taken: retry)."""
+    free gRPC port, each with its own metrics port; waits until every one is SERVING (a port taken: retry).
+    `kwargs` go to each SeeqServer (env, tls_ca)."""
     for _ in range(tries):
         port = free_port()
-        replicas = [SeeqServer(args=args, grpc_port=port, host=h) for h in hosts]
+        replicas = [SeeqServer(args=args, grpc_port=port, host=h, **kwargs) for h in hosts]
         for r in replicas:
             r.start(wait=False)
         if all(r.wait_serving() for r in replicas):

@@ -6,6 +6,7 @@ same port, with `--max-connection-age-s 2` as a fleet would run them."""
 
 from __future__ import annotations
 
+import subprocess
 import threading
 import time
 
@@ -13,7 +14,7 @@ import pytest
 
 from seeq_server import SeeqServer, start_replicas
 
-from seeq_client import CriticClient, RetryPolicy
+from seeq_client import CriticClient, PermissionDeniedError, RetryPolicy
 from seeq_client.client import channel_target
 
 FLEET_ARGS = ["--max-connection-age-s", "2", "--max-connection-age-grace-s", "1"]
@@ -83,7 +84,8 @@ def test_the_accepted_target_forms() -> None:
     assert (one.target, one.balanced, one.authority, one.tls) == ("localhost:50051", False, None, False)
     assert channel_target("https://critic:443").tls
     listed = channel_target("127.0.0.1:5001, 127.0.0.2:5001")
-    assert (listed.target, listed.balanced, listed.authority) == ("ipv4:127.0.0.1:5001,127.0.0.2:5001", True, "127.0.0.1:5001")
+    assert listed.target == "ipv4:127.0.0.1:5001,127.0.0.2:5001"
+    assert (listed.balanced, listed.authority) == (True, "127.0.0.1:5001")
     assert channel_target(["127.0.0.1:5001", "127.0.0.2:5001"]) == listed
     assert channel_target(["https://10.0.0.1:5001", "https://10.0.0.2:5001"]).tls
     v6 = channel_target("[::1]:5001,[fe80::1]:5001")
@@ -135,8 +137,10 @@ def test_a_listed_replica_that_starts_late_gets_traffic_within_seconds(replicas)
             wait_until(lambda: load.ok >= 100, 20)
             late.start()
             took = wait_until(lambda: served(late) > 0, 5)
-            before = load.ok
+            before, late_before = load.ok, served(late)
             wait_until(lambda: load.ok >= before + 100, 20)
+            # In the rotation: about a quarter of the calls since.
+            assert served(late) - late_before >= 10
         assert load.failures == []
         assert served(late) > 0, f"the late replica got nothing ({took:.1f} s)"
         assert all(served(r) > 0 for r in replicas)
@@ -179,3 +183,31 @@ def test_the_steering_proxy_balances_over_the_listed_critics(replicas, fx, tmp_p
                 assert robot.infer(robot_obs(fx))["q_values"].shape == (2,)
     scored = [r.metric("seeq_requests_total", 'rpc="ScoreCandidates"', 'outcome="ok"') for r in replicas]
     assert sum(scored) == 9 and all(n > 0 for n in scored), scored
+
+
+def test_tls_and_tokens_work_over_a_balanced_list(tmp_path) -> None:
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert)]
+        + ["-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )
+    ca = cert.read_bytes()
+    tls = ["--tls-cert", str(cert), "--tls-key", str(key)]
+    replicas = start_replicas(HOSTS[:2], [*FLEET_ARGS, *tls], tls_ca=ca, env={"SEEQ_ROBOT_TOKENS": "robot-secret"})
+    try:
+        target = [r.target for r in replicas]
+        # The name checked in the certificate: tls_server_name, else the first address (the :authority sent).
+        for name in ("localhost", None):
+            with CriticClient(target, root_certificates=ca, tls_server_name=name, token="robot-secret") as c:
+                for _ in range(20):
+                    c.model_info()
+        counts = [served(r) for r in replicas]
+        assert sum(counts) == 40 and all(n >= 5 for n in counts), counts
+        with CriticClient(["https://" + t for t in target], root_certificates=ca, token="nope") as c:
+            with pytest.raises(PermissionDeniedError):
+                c.model_info()
+    finally:
+        for r in replicas:
+            r.stop()

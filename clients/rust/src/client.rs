@@ -1,6 +1,7 @@
 //! `CriticClient`: the generated tonic client behind deadlines, retries on UNAVAILABLE, TLS and tokens.
 
 use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -107,10 +108,36 @@ impl ClientOptions {
     }
 }
 
-/// A client of one critic server. Cheap to clone; clones share the connection.
+/// One replica of the critic: its connection, and whether it is out of the rotation (it failed a call with
+/// UNAVAILABLE; a background probe puts it back once it answers).
+struct Replica {
+    client: CriticServiceClient<Channel>,
+    down: AtomicBool,
+}
+
+/// The replicas a client balances over, round-robin.
+struct Replicas {
+    replicas: Vec<Replica>,
+    next: AtomicUsize,
+}
+
+impl Replicas {
+    /// The next replica in turn that is up (when none is, the next in turn all the same).
+    fn pick(&self) -> usize {
+        let n = self.replicas.len();
+        if n == 1 {
+            return 0;
+        }
+        let start = self.next.fetch_add(1, Ordering::Relaxed) % n;
+        (0..n).map(|i| (start + i) % n).find(|&i| !self.replicas[i].down.load(Ordering::Relaxed)).unwrap_or(start)
+    }
+}
+
+/// A client of the critic: one server, or several replicas balanced round-robin. Cheap to clone; clones
+/// share the connections.
 #[derive(Clone)]
 pub struct CriticClient {
-    inner: CriticServiceClient<Channel>,
+    replicas: Arc<Replicas>,
     auth: Option<MetadataValue<Ascii>>,
     timeout: Option<Duration>,
     retry: RetryPolicy,
@@ -126,31 +153,45 @@ impl std::fmt::Debug for CriticClient {
 }
 
 impl CriticClient {
-    /// A client of the critic at `url` ("host:port", "http://host:port" or "https://host:port").
+    /// A client of the critic at `url` ("host:port", "http://host:port" or "https://host:port"), or of
+    /// several replicas listed comma-separated ("10.0.0.1:50051,10.0.0.2:50051"), as [`connect_many`] does:
+    /// the same string works here, in the Python client and in `seeq-steer-proxy --critic`.
     ///
     /// The connection is made on the first call (and remade after failures), so a server that is not up
     /// yet gives UNAVAILABLE there, which is retried.
+    ///
+    /// [`connect_many`]: CriticClient::connect_many
     pub async fn connect(url: &str, options: ClientOptions) -> Result<Self, ClientError> {
-        let tls = options.tls.clone().or_else(|| url.starts_with("https://").then(TlsOptions::default));
-        let url = if url.contains("://") {
-            url.to_string()
-        } else {
-            format!("{}://{url}", if tls.is_some() { "https" } else { "http" })
-        };
-        let mut endpoint = Endpoint::from_shared(url.clone())
-            .map_err(|e| ClientError::Config(format!("bad critic URL {url:?}: {e}")))?
-            .connect_timeout(options.connect_timeout)
-            .tcp_nodelay(true);
-        if let Some(tls) = tls {
-            let mut config = ClientTlsConfig::new();
-            config = match &tls.ca_pem {
-                Some(pem) => config.ca_certificate(Certificate::from_pem(pem)),
-                None => config.with_webpki_roots(),
-            };
-            if let Some(domain) = &tls.domain {
-                config = config.domain_name(domain.clone());
+        Self::connect_many(url.split(','), options).await
+    }
+
+    /// A client of several replicas of the critic, one URL each (the forms [`connect`] takes), balanced
+    /// round-robin: each call (and each retry) goes to the next replica in turn. A replica that fails a call
+    /// with UNAVAILABLE, or whose connection closes under the call (a replica stopping), leaves the rotation
+    /// and is probed in the background (GetModelInfo, backing off as the retry policy does, up to its
+    /// `max_backoff`) until it answers, then rejoins; the failed call is retried under the retry policy on
+    /// the next replica. So a listed replica that starts late gets calls within `max_backoff` of coming up,
+    /// and one that stops costs no call. Each connection is remade when it ends (the server's GOAWAY at its
+    /// max connection age). One URL is the plain single connection of [`connect`]. Host names are resolved
+    /// when each connection is made; a `dns:///` target (every address of one name) is not supported:
+    /// list the replicas.
+    ///
+    /// [`connect`]: CriticClient::connect
+    pub async fn connect_many<I, S>(urls: I, options: ClientOptions) -> Result<Self, ClientError>
+    where
+        I: IntoIterator<Item = S>,
+        S: AsRef<str>,
+    {
+        let mut endpoints = Vec::new();
+        let mut shown = Vec::new();
+        for url in urls {
+            let url = url.as_ref().trim();
+            if url.is_empty() {
+                return Err(ClientError::Config("an empty critic URL".into()));
             }
-            endpoint = endpoint.tls_config(config).map_err(|e| ClientError::Config(format!("TLS: {e}")))?;
+            let (endpoint, url) = endpoint(url, &options)?;
+            endpoints.push(endpoint);
+            shown.push(url);
         }
         let auth = match &options.token {
             Some(token) => Some(
@@ -160,17 +201,27 @@ impl CriticClient {
             ),
             None => None,
         };
-        let channel = endpoint.connect_lazy();
+        if endpoints.is_empty() {
+            return Err(ClientError::Config("no critic URL".into()));
+        }
+        let replicas = endpoints
+            .into_iter()
+            .map(|e| Replica {
+                client: CriticServiceClient::new(e.connect_lazy()).max_decoding_message_size(64 << 20),
+                down: AtomicBool::new(false),
+            })
+            .collect();
         Ok(Self {
-            inner: CriticServiceClient::new(channel).max_decoding_message_size(64 << 20),
+            replicas: Arc::new(Replicas { replicas, next: AtomicUsize::new(0) }),
             auth,
             timeout: options.timeout,
             retry: options.retry,
-            url,
+            url: shown.join(","),
             info: Arc::default(),
         })
     }
 
+    /// The critic's URL; with several replicas, their URLs comma-separated.
     pub fn url(&self) -> &str {
         &self.url
     }
@@ -185,9 +236,42 @@ impl CriticClient {
         Self { retry, ..self.clone() }
     }
 
-    /// The generated tonic client on the same connection, for anything the ergonomic layer does not cover.
+    /// The generated tonic client on the same connection, for anything the ergonomic layer does not cover
+    /// (with several replicas, the next one's in turn).
     pub fn grpc(&self) -> CriticServiceClient<Channel> {
-        self.inner.clone()
+        self.replicas.replicas[self.replicas.pick()].client.clone()
+    }
+
+    /// Takes replica `index` out of the rotation, and probes it (GetModelInfo, backing off as the retry
+    /// policy does, up to its `max_backoff`) until it answers, then puts it back.
+    fn eject(&self, index: usize) {
+        let replica = &self.replicas.replicas[index];
+        if self.replicas.replicas.len() == 1 || replica.down.swap(true, Ordering::Relaxed) {
+            return; // alone (nowhere else to go), or already out and probed
+        }
+        let Ok(runtime) = tokio::runtime::Handle::try_current() else {
+            replica.down.store(false, Ordering::Relaxed);
+            return;
+        };
+        let (replicas, auth, retry) = (self.replicas.clone(), self.auth.clone(), self.retry.clone());
+        runtime.spawn(async move {
+            let replica = &replicas.replicas[index];
+            let mut attempt = 0;
+            loop {
+                tokio::time::sleep(retry.delay(attempt)).await;
+                attempt = (attempt + 1).min(16);
+                let mut req = tonic::Request::new(pb::GetModelInfoRequest {});
+                req.set_timeout(retry.max_backoff.max(Duration::from_secs(1)));
+                if let Some(auth) = &auth {
+                    req.metadata_mut().insert("authorization", auth.clone());
+                }
+                match replica.client.clone().get_model_info(req).await {
+                    Err(status) if is_unavailable(&status) => continue,
+                    _ => break, // it answers (an error other than UNAVAILABLE is an answer too)
+                }
+            }
+            replica.down.store(false, Ordering::Relaxed);
+        });
     }
 
     /// Describes the model being served (and remembers it, for `score`'s default embodiment).
@@ -286,7 +370,8 @@ impl CriticClient {
             if let Some(auth) = &self.auth {
                 req.metadata_mut().insert("authorization", auth.clone());
             }
-            let reply = send(self.inner.clone(), req);
+            let index = self.replicas.pick();
+            let reply = send(self.replicas.replicas[index].client.clone(), req);
             let reply = match remaining {
                 Some(r) => tokio::time::timeout(r, reply).await.map_err(|_| expired())?,
                 None => reply.await,
@@ -296,6 +381,10 @@ impl CriticClient {
                 // tonic enforces the grpc-timeout it sends, racing the timer above: same deadline, same error.
                 Err(status) if status.code() == tonic::Code::Cancelled && status.message() == "Timeout expired" => {
                     return Err(expired())
+                }
+                Err(status) if is_unavailable(&status) => {
+                    self.eject(index);
+                    ClientError::Unavailable(status.message().to_string())
                 }
                 Err(status) => ClientError::from(status),
             };
@@ -310,6 +399,48 @@ impl CriticClient {
             attempt += 1;
         }
     }
+}
+
+/// UNAVAILABLE, or the call failed in the transport without an answer from the server (the connection closed
+/// under it: a replica stopping, a connection ended at its max age), which tonic reports as CANCELLED or UNKNOWN
+/// with the transport error as source. A status the server sent has no source.
+fn is_unavailable(status: &Status) -> bool {
+    match status.code() {
+        tonic::Code::Unavailable => true,
+        tonic::Code::Cancelled | tonic::Code::Unknown => std::error::Error::source(status).is_some(),
+        _ => false,
+    }
+}
+
+/// One critic URL as a lazily connected tonic endpoint with the options' TLS, and the URL with its scheme.
+fn endpoint(url: &str, options: &ClientOptions) -> Result<(Endpoint, String), ClientError> {
+    if url.starts_with("dns:") || url.starts_with("ipv4:") || url.starts_with("ipv6:") {
+        return Err(ClientError::Config(format!(
+            "critic URL {url:?}: gRPC resolver targets are not supported; list the replicas' URLs comma-separated"
+        )));
+    }
+    let tls = options.tls.clone().or_else(|| url.starts_with("https://").then(TlsOptions::default));
+    let url = if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("{}://{url}", if tls.is_some() { "https" } else { "http" })
+    };
+    let mut endpoint = Endpoint::from_shared(url.clone())
+        .map_err(|e| ClientError::Config(format!("bad critic URL {url:?}: {e}")))?
+        .connect_timeout(options.connect_timeout)
+        .tcp_nodelay(true);
+    if let Some(tls) = tls {
+        let mut config = ClientTlsConfig::new();
+        config = match &tls.ca_pem {
+            Some(pem) => config.ca_certificate(Certificate::from_pem(pem)),
+            None => config.with_webpki_roots(),
+        };
+        if let Some(domain) = &tls.domain {
+            config = config.domain_name(domain.clone());
+        }
+        endpoint = endpoint.tls_config(config).map_err(|e| ClientError::Config(format!("TLS: {e}")))?;
+    }
+    Ok((endpoint, url))
 }
 
 /// The embodiment for an observation that names none: the critic's only one ("" when it has none, for the
@@ -361,5 +492,20 @@ mod tests {
         assert!(matches!(err, ClientError::Config(m) if m.contains("ASCII")));
         let client = CriticClient::connect("127.0.0.1:1", ClientOptions::default()).await.unwrap();
         assert_eq!(client.url(), "http://127.0.0.1:1");
+        let several =
+            CriticClient::connect("127.0.0.1:1, https://127.0.0.2:1", ClientOptions::default()).await.unwrap();
+        assert_eq!(several.url(), "http://127.0.0.1:1,https://127.0.0.2:1");
+        let listed =
+            CriticClient::connect_many(["127.0.0.1:1", "127.0.0.2:1"], ClientOptions::default()).await.unwrap();
+        assert_eq!(listed.url(), "http://127.0.0.1:1,http://127.0.0.2:1");
+        for bad in ["127.0.0.1:1,", "dns:///critic:1"] {
+            let err = CriticClient::connect(bad, ClientOptions::default()).await.unwrap_err();
+            assert!(matches!(err, ClientError::Config(_)), "{bad}: {err:?}");
+        }
+        let none: [&str; 0] = [];
+        assert!(matches!(
+            CriticClient::connect_many(none, ClientOptions::default()).await,
+            Err(ClientError::Config(_))
+        ));
     }
 }

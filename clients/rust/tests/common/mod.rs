@@ -42,6 +42,8 @@ pub fn free_port() -> u16 {
 
 pub struct Server {
     pub child: Child,
+    /// The loopback address it listens on (127.0.0.1; 127.0.0.2 ... for replicas: all of 127/8 is lo).
+    pub host: String,
     pub grpc_port: u16,
     pub metrics_port: u16,
 }
@@ -54,10 +56,15 @@ impl Server {
 
     /// The same on another checkpoint directory.
     pub fn spawn_checkpoint(checkpoint: &Path, extra: &[&str], envs: &[(&str, &str)], grpc_port: u16) -> Self {
+        Self::spawn_on(checkpoint, "127.0.0.1", extra, envs, grpc_port)
+    }
+
+    /// The same on another loopback address.
+    pub fn spawn_on(checkpoint: &Path, host: &str, extra: &[&str], envs: &[(&str, &str)], grpc_port: u16) -> Self {
         let metrics_port = free_port();
         let mut cmd = Command::new(seeq_bin());
         cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
-            .args(["--grpc-addr", &format!("127.0.0.1:{grpc_port}")])
+            .args(["--grpc-addr", &format!("{host}:{grpc_port}")])
             .args(["--metrics-addr", &format!("127.0.0.1:{metrics_port}")])
             .args(extra)
             .env("RUST_LOG", "warn")
@@ -67,7 +74,31 @@ impl Server {
         for (k, v) in envs {
             cmd.env(k, v);
         }
-        Self { child: cmd.spawn().expect("seeq serve starts"), grpc_port, metrics_port }
+        Self { child: cmd.spawn().expect("seeq serve starts"), host: host.to_string(), grpc_port, metrics_port }
+    }
+
+    /// One server per loopback host, all on the same free gRPC port (each its own metrics port), once every
+    /// one is SERVING (a port taken in between: retry on another).
+    pub async fn start_replicas(hosts: &[&str], extra: &[&str]) -> Vec<Self> {
+        'tries: for _ in 0..5 {
+            let port = free_port();
+            let mut replicas: Vec<Self> =
+                hosts.iter().map(|h| Self::spawn_on(&fixture_checkpoint(), h, extra, &[], port)).collect();
+            for r in &mut replicas {
+                if !r.wait_serving().await {
+                    continue 'tries;
+                }
+            }
+            return replicas;
+        }
+        panic!("{} replicas did not start after 5 tries", hosts.len());
+    }
+
+    /// SIGTERM (the server drains, then exits), and waits for the exit.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        let pid = self.child.id().to_string();
+        assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+        self.child.wait().unwrap()
     }
 
     /// Starts it on free ports and waits until it reports SERVING (a port taken in between: retry).
@@ -87,7 +118,7 @@ impl Server {
     }
 
     pub fn url(&self) -> String {
-        format!("http://127.0.0.1:{}", self.grpc_port)
+        format!("http://{}:{}", self.host, self.grpc_port)
     }
 
     /// True once SERVING; false if the process exited first.
