@@ -630,9 +630,13 @@ def test_links_point_into_the_repository():
 def test_repository_paths_in_the_readme_exist():
     """Paths the README names in backticks (`src/...`, `tools/...`) exist."""
     tops = ("src/", "tools/", "tests/", "config/", "proto/", "clients/", "docs/", "benches/", "docker/", "deploy/", "sim/")
+    # Made by the set-up, not committed: absent on a fresh clone until tools/buf/lint.sh has run.
+    generated = {"tools/buf/node_modules"}
     missing = []
     for token in re.findall(r"`([^`\s]+)`", README.read_text()):
         token = token.rstrip(".,:;")
+        if token in generated:
+            continue
         if token.startswith(tops) and not any(ch in token for ch in "*{<$"):
             if not (REPO / token).exists():
                 missing.append(token)
