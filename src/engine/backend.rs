@@ -42,11 +42,6 @@ pub(super) fn spawn<B: Backend>(rx: Receiver<Job<B>>, config: EngineConfig, hear
 }
 
 fn run_batch<B: Backend>(batch: Vec<Job<B>>) {
-    let started = Instant::now();
-    for job in &batch {
-        metrics::histogram!("seeq_queue_duration_seconds", "kind" => job.cost.kind.as_str())
-            .record(started.duration_since(job.enqueued).as_secs_f64());
-    }
     // Jobs prepared for different models (a swap happened while they queued) run separately.
     let mut groups: Vec<Vec<Job<B>>> = Vec::new();
     for job in batch {
@@ -69,8 +64,15 @@ fn run_group<B: Backend>(jobs: Vec<Job<B>>) {
     let candidates: usize = jobs.iter().map(|j| j.cost.candidates).sum();
     metrics::histogram!("seeq_batch_size_candidates").record(candidates as f64);
     let started = Instant::now();
-    let (inputs, replies): (Vec<B::Input>, Vec<Reply<B>>) =
-        jobs.into_iter().map(|j| (j.input, (j.reply, started.duration_since(j.enqueued)))).unzip();
+    let (inputs, replies): (Vec<B::Input>, Vec<Reply<B>>) = jobs
+        .into_iter()
+        .map(|j| {
+            let queued = started.duration_since(j.enqueued);
+            metrics::histogram!("seeq_queue_duration_seconds", "kind" => j.cost.kind.as_str())
+                .record(queued.as_secs_f64());
+            (j.input, (j.reply, queued))
+        })
+        .unzip();
 
     let result = run_guarded(model.as_ref(), &inputs);
     let compute = started.elapsed();

@@ -229,11 +229,6 @@ impl<B: Backend> Engine<B> {
         Self { queue, depth, max_queue, heartbeat }
     }
 
-    /// Whether the backend thread is alive, and how long its current batch has been running.
-    pub fn backend_state(&self) -> BackendState {
-        self.monitor().state()
-    }
-
     /// A view of the backend thread that does not keep the engine open (for a watchdog).
     pub fn monitor(&self) -> BackendMonitor {
         BackendMonitor(self.heartbeat.clone())

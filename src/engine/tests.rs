@@ -268,16 +268,16 @@ async fn a_job_gives_back_its_place_once_the_batcher_takes_it() {
 async fn the_backend_state_tells_how_long_the_current_batch_has_run() {
     let engine = Engine::start(config(8, 1000, 0, 16));
     let (model, control) = fake("m");
-    assert_eq!(engine.backend_state(), BackendState { alive: true, busy_for: None });
+    assert_eq!(engine.monitor().state(), BackendState { alive: true, busy_for: None });
     let gate = hold(&engine, &model, &control).await;
-    let state = engine.backend_state();
+    let state = engine.monitor().state();
     assert!(state.alive && state.busy_for.is_some(), "{state:?}");
     control.release.send(()).unwrap();
     gate.await.unwrap().unwrap();
     let deadline = Instant::now() + Duration::from_secs(10);
-    while engine.backend_state().busy_for.is_some() {
+    while engine.monitor().state().busy_for.is_some() {
         assert!(Instant::now() < deadline, "the backend never became idle");
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
-    assert!(engine.backend_state().alive);
+    assert!(engine.monitor().state().alive);
 }

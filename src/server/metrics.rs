@@ -149,18 +149,9 @@ pub fn record_process_metrics() {
     }
 }
 
-/// Runs a model load `f` (ending with [`super::warm_up`] on the same thread) and, when it succeeds, records its
-/// time without the warm-up as `seeq_model_load_duration_seconds` (the warm-up records its own).
-pub fn timed_load<T, E>(f: impl FnOnce() -> Result<T, E>) -> Result<T, E> {
-    let _ = super::take_warm_up_time();
-    let started = Instant::now();
-    let out = f();
-    let warm_up = super::take_warm_up_time().unwrap_or_default();
-    if out.is_ok() {
-        metrics::histogram!("seeq_model_load_duration_seconds")
-            .record(started.elapsed().saturating_sub(warm_up).as_secs_f64());
-    }
-    out
+/// Records one model load (weights mapped and converted, before its warm-up) that took since `started`.
+pub fn record_model_load(started: Instant) {
+    metrics::histogram!("seeq_model_load_duration_seconds").record(started.elapsed().as_secs_f64());
 }
 
 /// Counts and times one checkpoint push that ended with `result`.

@@ -36,20 +36,23 @@ pub fn checkpoint_loader(config: &ServeConfig) -> Loader {
     let config = config.clone();
     Box::new(move || {
         let device = config.device.open()?;
-        let mut critic = match activated_version(&config) {
-            Some(dir) => match LoadedCritic::load(Some(&dir.display().to_string()), &device, config.dtype) {
+        let activated = activated_version(&config).and_then(|dir| {
+            match LoadedCritic::load(Some(&dir.display().to_string()), &device, config.dtype) {
                 Ok(critic) => {
                     tracing::info!(dir = %dir.display(), "serving the version last activated in the checkpoint store");
-                    critic
+                    Some(critic)
                 }
                 Err(e) => {
                     tracing::error!(
                         dir = %dir.display(),
                         "the version last activated cannot be loaded ({e}); serving the configured checkpoint"
                     );
-                    LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?
+                    None
                 }
-            },
+            }
+        });
+        let mut critic = match activated {
+            Some(critic) => critic,
             None => LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?,
         };
         critic.preprocessor = critic.preprocessor.with_limits(config.request_limits());
@@ -80,25 +83,13 @@ pub fn model_version(critic: &LoadedCritic) -> String {
     }
 }
 
-thread_local! {
-    /// How long the last warm-up on this thread took (for [`metrics::timed_load`]).
-    static WARM_UP_TIME: std::cell::Cell<Option<Duration>> = const { std::cell::Cell::new(None) };
-}
-
-/// The time of the last [`warm_up`] run on this thread, if any since the last call.
-pub(crate) fn take_warm_up_time() -> Option<Duration> {
-    WARM_UP_TIME.with(|t| t.take())
-}
-
 /// One decode + score through the model, so the first robot does not pay for lazy allocations. Returns its
 /// output (checkpoint pushes check that its Q-values are finite). Timed as `seeq_model_warmup_duration_seconds`.
 pub(crate) fn warm_up(critic: &LoadedCritic) -> crate::Result<Vec<crate::model::CriticOutput>> {
     let started = std::time::Instant::now();
     let out = warm_up_pass(critic);
-    let took = started.elapsed();
-    WARM_UP_TIME.with(|t| t.set(Some(took)));
     if out.is_ok() {
-        ::metrics::histogram!("seeq_model_warmup_duration_seconds").record(took.as_secs_f64());
+        ::metrics::histogram!("seeq_model_warmup_duration_seconds").record(started.elapsed().as_secs_f64());
     }
     out
 }
@@ -334,11 +325,11 @@ pub async fn serve(
 
     let load = async move {
         let model = tokio::task::spawn_blocking(move || {
-            metrics::timed_load(|| -> anyhow::Result<ServedModel> {
-                let model = loader()?;
-                warm_up(&model.critic).context("warm-up forward pass")?;
-                Ok(model)
-            })
+            let started = std::time::Instant::now();
+            let model = loader()?;
+            metrics::record_model_load(started);
+            warm_up(&model.critic).context("warm-up forward pass")?;
+            anyhow::Ok(model)
         })
         .await??;
         let demo = model.critic.config.seeq.demo;

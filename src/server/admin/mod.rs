@@ -230,9 +230,8 @@ impl Inner {
         fail::fail_point!("verify-stall");
         let dir = verify::unpack_upload(staging)?;
         let label = format!("<pushed {}>", record.version);
-        let mut model = super::metrics::timed_load(|| {
-            verify::load_verified(&dir.display().to_string(), &label, serving, &record.version, &self.config)
-        })?;
+        let mut model =
+            verify::load_verified(&dir.display().to_string(), &label, serving, &record.version, &self.config)?;
         if abandoned.load(Ordering::Acquire) {
             return Err(Failure::internal("verification was given up; nothing was stored"));
         }
@@ -283,28 +282,33 @@ impl Inner {
         if serving.version == version || failed.as_deref() == Some(version.as_str()) {
             return;
         }
-        let Ok(busy) = self.begin(format!("following the checkpoint store to version {version}")) else { return };
-        let inner = self.clone();
-        let v = version.clone();
-        let loaded = tokio::task::spawn_blocking(move || {
-            let (spec, label) = (inner.store.dir(&v).display().to_string(), format!("<version {v}>"));
-            let model =
-                super::metrics::timed_load(|| verify::load_verified(&spec, &label, &serving, &v, &inner.config));
-            drop(busy);
-            model
-        })
-        .await;
-        match loaded {
-            Ok(Ok(model)) => {
+        let Ok(_busy) = self.begin(format!("following the checkpoint store to version {version}")) else { return };
+        match self.load(self.store.dir(&version).display().to_string(), &version, serving).await {
+            Ok(model) => {
                 tracing::info!(%version, "following the checkpoint store: another replica activated this version");
                 self.swap_in(Arc::new(model));
             }
-            Ok(Err(f)) => {
+            Err(f) => {
                 tracing::error!(%version, error = %f.status.message(), "cannot serve the store's activated version");
                 *self.follow_failed.lock().unwrap_or_else(|e| e.into_inner()) = Some(version);
             }
-            Err(e) => tracing::error!(%version, "loading the store's activated version panicked: {e}"),
         }
+    }
+
+    /// Loads `spec` as `version` next to `serving`, with every check, on a blocking thread (load time recorded).
+    async fn load(
+        self: &Arc<Self>,
+        spec: String,
+        version: &str,
+        serving: Arc<ServedModel>,
+    ) -> Result<ServedModel, Failure> {
+        let (inner, version) = (self.clone(), version.to_string());
+        tokio::task::spawn_blocking(move || {
+            let label = format!("<version {version}>");
+            verify::load_verified(&spec, &label, &serving, &version, &inner.config)
+        })
+        .await
+        .map_err(|e| Failure::internal(format!("loading panicked: {e}")))?
     }
 }
 
@@ -491,14 +495,7 @@ impl CheckpointApi {
         let inner = inner.clone();
         let task = tokio::spawn(async move {
             let _busy = busy;
-            let loader = inner.clone();
-            let label = format!("<version {version}>");
-            let v = version.clone();
-            let model = tokio::task::spawn_blocking(move || {
-                super::metrics::timed_load(|| verify::load_verified(&spec, &label, &serving, &v, &loader.config))
-            })
-            .await
-            .map_err(|e| Failure::internal(format!("loading panicked: {e}")))??;
+            let model = inner.load(spec, &version, serving).await?;
             let replaced = inner.activate(Arc::new(model))?.unwrap_or_default();
             Ok(pb::ActivateCheckpointResponse { version, previous_version: replaced, loaded_from_store: true })
         });

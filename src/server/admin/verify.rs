@@ -55,8 +55,10 @@ pub fn load_verified(
     check_compatible(&serving.critic.config, &source.config).map_err(incompatible)?;
     check_tensors(&serving.critic.config, &source.files).map_err(incompatible)?;
     let device = serving.critic.network.device().clone();
+    let started = std::time::Instant::now();
     let mut critic = LoadedCritic::from_source(source, &device, config.dtype)
         .map_err(|e| failed(format!("loading the checkpoint: {}", tidy(e.to_string()))))?;
+    crate::server::metrics::record_model_load(started);
     critic.preprocessor = critic.preprocessor.with_limits(config.limits);
     let out = crate::server::warm_up(&critic).map_err(|e| failed(format!("warm-up forward pass failed: {e}")))?;
     let q = out.first().and_then(|o| o.q_values.clone()).unwrap_or_default();
