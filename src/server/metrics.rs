@@ -189,14 +189,9 @@ pub fn set_request_log_level(level: RequestLogLevel) {
 }
 
 fn request_log_level() -> RequestLogLevel {
-    match REQUEST_LOG_LEVEL.load(Ordering::Relaxed) {
-        l if l == RequestLogLevel::Off as u8 => RequestLogLevel::Off,
-        l if l == RequestLogLevel::Error as u8 => RequestLogLevel::Error,
-        l if l == RequestLogLevel::Warn as u8 => RequestLogLevel::Warn,
-        l if l == RequestLogLevel::Info as u8 => RequestLogLevel::Info,
-        l if l == RequestLogLevel::Trace as u8 => RequestLogLevel::Trace,
-        _ => RequestLogLevel::Debug,
-    }
+    // The variants in declaration order, so a discriminant indexes its variant.
+    let levels = <RequestLogLevel as clap::ValueEnum>::value_variants();
+    levels.get(REQUEST_LOG_LEVEL.load(Ordering::Relaxed) as usize).copied().unwrap_or(RequestLogLevel::Debug)
 }
 
 /// What the handler learnt about a call, for its log event. Unset fields are left out of the event.

@@ -535,7 +535,9 @@ impl Trainer {
     /// on. A failed final push is an error (`push_failure = fail`, the default) or a warning (`warn`).
     pub fn run(&mut self) -> anyhow::Result<Vec<StepStats>> {
         let runtime = tokio::runtime::Runtime::new()?;
-        let mut pushes: Vec<tokio::task::JoinHandle<anyhow::Result<()>>> = Vec::new();
+        // Pushes run one after the other: each waits for the one before, so only the last is held here.
+        let mut last_push: Option<tokio::task::JoinHandle<anyhow::Result<()>>> = None;
+        let push_target = self.push_target();
         let admin_token = match &self.cfg.admin_token_file {
             None => String::new(),
             Some(file) => {
@@ -565,10 +567,10 @@ impl Trainer {
             if at_push || self.step == self.cfg.steps {
                 let (version, dir) = self.save_checkpoint()?;
                 tracing::info!(%version, dir = %dir.display(), "saved checkpoint");
-                if let Some(target) = self.push_target() {
+                if let Some(target) = push_target.clone() {
                     let (token, options) = (admin_token.clone(), push_options.clone());
-                    let previous = pushes.pop();
-                    pushes.push(runtime.spawn(async move {
+                    let previous = last_push.take();
+                    last_push = Some(runtime.spawn(async move {
                         if let Some(p) = previous {
                             if let Ok(Err(e)) = p.await {
                                 tracing::warn!("an earlier push failed, training goes on: {e:#}");
@@ -591,7 +593,7 @@ impl Trainer {
             "training done"
         );
         // The last push waits for the ones before it, so its outcome is the final push's.
-        if let Some(last) = pushes.pop() {
+        if let Some(last) = last_push {
             match (runtime.block_on(last)?, self.cfg.push_failure) {
                 (Ok(()), _) => {}
                 (Err(e), PushFailure::Fail) => {
