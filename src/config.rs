@@ -192,6 +192,9 @@ layered_config! { ServeArgs => ServeConfig {
     tls_cert: PathBuf, "SEEQ_TLS_CERT";
     /// TLS private key (PEM).
     tls_key: PathBuf, "SEEQ_TLS_KEY";
+    /// OpenTelemetry collector (OTLP/gRPC, `http://host:4317`; `https://` for TLS): one trace per call, with
+    /// spans for its preprocessing, queue wait and the prefix, decode and suffix passes. Unset: no traces.
+    otlp_endpoint: String, "SEEQ_OTLP_ENDPOINT";
 }}
 
 /// The level of the per-request log event, or off.

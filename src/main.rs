@@ -19,8 +19,14 @@ fn main() -> anyhow::Result<()> {
                 seeq::server::metrics::install_exporter(config.metrics_addr)?;
                 tracing::info!(addr = %config.metrics_addr, "Prometheus metrics at GET /metrics");
                 let listener = tokio::net::TcpListener::bind(config.grpc_addr).await?;
+                let traces = config.otlp_endpoint.as_deref().map(seeq::server::trace::install).transpose()?;
                 let loader = seeq::server::checkpoint_loader(&config);
-                seeq::server::serve(config, listener, loader, seeq::server::shutdown_signal()).await
+                let served = seeq::server::serve(config, listener, loader, seeq::server::shutdown_signal()).await;
+                if let Some(traces) = traces {
+                    // The exporter sends what is buffered through the runtime's I/O: flush before it stops.
+                    tokio::task::spawn_blocking(move || traces.shutdown()).await?;
+                }
+                served
             });
             // Drained: do not wait for blocking work still running (a checkpoint verification cut by the drain).
             runtime.shutdown_timeout(std::time::Duration::from_secs(1));

@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-pub use served::ServedModel;
+pub use served::{Answer, ServedModel};
 
 /// What runs batches: a model, or a fake in tests.
 pub trait Backend: Send + Sync + 'static {

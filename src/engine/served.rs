@@ -2,7 +2,7 @@
 
 use super::{Backend, JobCost, JobKind};
 use crate::load::LoadedCritic;
-use crate::model::{CheckpointConfig, CriticInput, CriticOutput};
+use crate::model::{CheckpointConfig, CriticInput, CriticOutput, Passes};
 
 /// A loaded critic and the version it is served under.
 pub struct ServedModel {
@@ -26,6 +26,13 @@ impl ServedModel {
     }
 }
 
+/// One request's answer, and when the passes of the batch that answered it ran.
+#[derive(Debug)]
+pub struct Answer {
+    pub output: CriticOutput,
+    pub passes: Passes,
+}
+
 /// Tokens a request occupies in a batch: its prefix (present cameras, task, subtask or the decode budget,
 /// "\n") and its candidates' suffixes.
 fn job_tokens(cfg: &CheckpointConfig, input: &CriticInput) -> usize {
@@ -37,7 +44,7 @@ fn job_tokens(cfg: &CheckpointConfig, input: &CriticInput) -> usize {
 
 impl Backend for ServedModel {
     type Input = CriticInput;
-    type Output = CriticOutput;
+    type Output = Answer;
 
     fn cost(&self, input: &CriticInput) -> JobCost {
         JobCost {
@@ -47,9 +54,9 @@ impl Backend for ServedModel {
         }
     }
 
-    fn run(&self, batch: &[CriticInput]) -> Result<Vec<CriticOutput>, String> {
+    fn run(&self, batch: &[CriticInput]) -> Result<Vec<Answer>, String> {
         self.injected_faults(batch)?;
-        let outputs = self.critic.network.run(batch).map_err(|e| e.to_string())?;
+        let (outputs, passes) = self.critic.network.run_timed(batch).map_err(|e| e.to_string())?;
         for out in &outputs {
             if let Some(q) = &out.q_values {
                 metrics::counter!("seeq_candidates_scored_total").increment(q.len() as u64);
@@ -58,6 +65,6 @@ impl Backend for ServedModel {
                 metrics::counter!("seeq_subtask_tokens_decoded_total").increment(out.subtask_ids.len() as u64);
             }
         }
-        Ok(outputs)
+        Ok(outputs.into_iter().map(|output| Answer { output, passes }).collect())
     }
 }

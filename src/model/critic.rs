@@ -2,6 +2,8 @@
 //! [+ subtask + "\n"]), batched greedy subtask decoding on the prefix cache, and one batched suffix pass that
 //! scores every robot's candidates against its cached prefix.
 
+use std::time::Instant;
+
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
@@ -52,6 +54,31 @@ pub struct CriticOutput {
 /// Index of the highest Q-value (the first one on ties): the candidate to execute.
 pub fn best_index(q: &[f32]) -> usize {
     q.iter().enumerate().fold(0, |best, (i, v)| if *v > q[best] { i } else { best })
+}
+
+/// A stretch of time (monotonic clock).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Interval {
+    pub start: Instant,
+    pub end: Instant,
+}
+
+impl Interval {
+    pub fn duration(&self) -> std::time::Duration {
+        self.end.saturating_duration_since(self.start)
+    }
+}
+
+/// When the passes of one batch ran; every request of the batch shares them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Passes {
+    /// Observations in the batch.
+    pub rows: usize,
+    pub prefix: Interval,
+    /// None when every row had its subtask.
+    pub decode: Option<Interval>,
+    /// None when no row had candidates.
+    pub suffix: Option<Interval>,
 }
 
 /// The state after the prefix pass: the KV cache of every row and, for rows whose subtask is still to be
@@ -185,18 +212,34 @@ impl Critic {
     /// Decodes (where needed) and scores a batch of observations: one prefix pass, batched decode steps,
     /// one suffix pass.
     pub fn run(&self, batch: &[CriticInput]) -> Result<Vec<CriticOutput>> {
+        Ok(self.run_timed(batch)?.0)
+    }
+
+    /// [`Critic::run`], also saying when each pass ran (the device synchronized at each pass's end, so the
+    /// times are the passes' and not the launches').
+    pub fn run_timed(&self, batch: &[CriticInput]) -> Result<(Vec<CriticOutput>, Passes)> {
+        let start = Instant::now();
         let mut prefix = self.prefill(batch)?;
+        self.device.synchronize()?;
+        let prefix_pass = Interval { start, end: Instant::now() };
+        let decoding = prefix.subtasks.iter().any(Option::is_none);
         self.decode(&mut prefix)?;
+        let decode_pass = decoding.then(|| Interval { start: prefix_pass.end, end: Instant::now() });
         let candidates: Vec<Option<&Candidates>> = batch.iter().map(|b| b.candidates.as_ref()).collect();
+        let suffix_start = Instant::now();
         let q = self.score(&prefix, &candidates)?;
-        Ok(q.into_iter()
+        let suffix_pass =
+            candidates.iter().any(Option::is_some).then(|| Interval { start: suffix_start, end: Instant::now() });
+        let outputs = q
+            .into_iter()
             .enumerate()
             .map(|(row, q_values)| CriticOutput {
                 subtask_ids: prefix.subtasks[row].clone().unwrap_or_default(),
                 subtask_decoded: prefix.decoded[row],
                 q_values,
             })
-            .collect())
+            .collect();
+        Ok((outputs, Passes { rows: batch.len(), prefix: prefix_pass, decode: decode_pass, suffix: suffix_pass }))
     }
 
     /// The prefix pass. Rows with a subtask get images + task + subtask + "\n"; rows without get images +

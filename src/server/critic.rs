@@ -11,7 +11,7 @@ use super::metrics::{RequestLog, RpcTimer};
 use super::status::Failure;
 use super::transport::{Admitted, Deadline};
 use crate::engine::{Admission, EngineError, ModelSlot, ServedModel};
-use crate::model::{best_index, CriticInput};
+use crate::model::{best_index, CriticInput, Interval};
 use crate::preprocess::{ImageData, Preprocessor, RawCandidates, RawObservation};
 use crate::proto::v1::critic_service_server::CriticService;
 use crate::proto::v1::{self as pb, image::Data};
@@ -123,18 +123,18 @@ impl CriticApi {
         })
         .await
         .map_err(|e| Failure::internal(format!("preprocessing panicked: {e}")))??;
-        metrics::histogram!("seeq_preprocess_duration_seconds").record(started.elapsed().as_secs_f64());
-        log.preprocess = Some(waited.elapsed());
         let queued = Instant::now();
+        metrics::histogram!("seeq_preprocess_duration_seconds").record((queued - started).as_secs_f64());
+        log.preprocess = Some(Interval { start: waited, end: queued });
         let submitted = admission.submit(model.clone(), input, deadline);
         let out = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), submitted).await.map_err(|_| EngineError::DeadlineExceeded),
             None => Ok(submitted.await),
         };
-        log.engine = Some(queued.elapsed());
+        log.engine = Some(Interval { start: queued, end: Instant::now() });
         let done = out??;
-        (log.queue, log.compute) = (Some(done.queued), Some(done.compute));
-        Ok((done.output, request, model))
+        (log.queue, log.compute, log.passes) = (Some(done.queued), Some(done.compute), Some(done.output.passes));
+        Ok((done.output.output, request, model))
     }
 
     async fn decode(
@@ -208,13 +208,15 @@ impl CriticApi {
     }
 }
 
+const CRITIC_SERVICE: &str = "seeq.v1.CriticService";
+
 #[tonic::async_trait]
 impl CriticService for CriticApi {
     async fn decode_subtask(
         &self,
         request: Request<pb::DecodeSubtaskRequest>,
     ) -> Result<Response<pb::DecodeSubtaskResponse>, Status> {
-        let mut timer = RpcTimer::start("DecodeSubtask");
+        let mut timer = RpcTimer::start(CRITIC_SERVICE, "DecodeSubtask", request.metadata());
         let result = self.decode(request, timer.log()).await;
         timer.finish(result)
     }
@@ -223,16 +225,16 @@ impl CriticService for CriticApi {
         &self,
         request: Request<pb::ScoreCandidatesRequest>,
     ) -> Result<Response<pb::ScoreCandidatesResponse>, Status> {
-        let mut timer = RpcTimer::start("ScoreCandidates");
+        let mut timer = RpcTimer::start(CRITIC_SERVICE, "ScoreCandidates", request.metadata());
         let result = self.score(request, timer.log()).await;
         timer.finish(result)
     }
 
     async fn get_model_info(
         &self,
-        _request: Request<pb::GetModelInfoRequest>,
+        request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::GetModelInfoResponse>, Status> {
-        let mut timer = RpcTimer::start("GetModelInfo");
+        let mut timer = RpcTimer::start(CRITIC_SERVICE, "GetModelInfo", request.metadata());
         let result = self.info(timer.log());
         timer.finish(result)
     }

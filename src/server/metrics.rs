@@ -20,7 +20,8 @@
 //!   sub-second precision), `process_open_fds`, `process_max_fds`, `process_start_time_seconds`.
 //!
 //! Every critic call also gives one log event (target `seeq::request`, at `request_log_level`) from
-//! [`RpcTimer`] or [`count_refused`]: the one place a call's outcome is known.
+//! [`RpcTimer`] or [`count_refused`]: the one place a call's outcome is known. [`RpcTimer`] also exports the
+//! call's trace (`super::trace`) when traces are on.
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -31,6 +32,7 @@ use tonic::{Code, Response, Status};
 
 use super::status::{code_name, Failure};
 use crate::config::RequestLogLevel;
+use crate::model::{Interval, Passes};
 
 /// Latency buckets from 1 ms to 10 s.
 const SECONDS_BUCKETS: [f64; 16] =
@@ -202,14 +204,18 @@ pub struct RequestLog {
     pub candidates: Option<u64>,
     /// Whether the subtask is (to be) decoded.
     pub decode: Option<bool>,
-    /// Time spent preprocessing (waiting for a preprocessing slot included); logged as preprocess_ms.
-    pub preprocess: Option<Duration>,
-    /// Time from queueing the job to its answer (queued + batched compute); logged as engine_ms.
-    pub engine: Option<Duration>,
+    /// Preprocessing (waiting for a preprocessing slot included); logged as preprocess_ms.
+    pub preprocess: Option<Interval>,
+    /// From queueing the job to its answer (queued + batched compute); logged as engine_ms.
+    pub engine: Option<Interval>,
     /// Of that, the wait for its batch (queue_ms) and the batch's compute (compute_ms).
     pub queue: Option<Duration>,
     pub compute: Option<Duration>,
+    /// When the passes of the batch that answered it ran (for its trace).
+    pub passes: Option<Passes>,
     pub model_version: Option<String>,
+    /// The caller's trace context, when traces are on and the call carried one.
+    pub parent: Option<opentelemetry::Context>,
 }
 
 impl RequestLog {
@@ -242,8 +248,8 @@ fn log_request(rpc: &str, log: &RequestLog, total: Option<Duration>, code: Code,
         robot_id = log.robot_id.as_deref(),
         candidates = log.candidates,
         decode = log.decode,
-        preprocess_ms = log.preprocess.map(millis),
-        engine_ms = log.engine.map(millis),
+        preprocess_ms = log.preprocess.map(|i| millis(i.duration())),
+        engine_ms = log.engine.map(|i| millis(i.duration())),
         queue_ms = log.queue.map(millis),
         compute_ms = log.compute.map(millis),
         total_ms = total.map(millis),
@@ -279,6 +285,7 @@ pub fn count_refused(rpc: &str, failure: &Failure) {
 /// the call short), it counts the call as cancelled.
 /// It also gives the call's one log event, with what the handler wrote into [`RpcTimer::log`].
 pub struct RpcTimer {
+    service: &'static str,
     rpc: &'static str,
     started: Instant,
     done: bool,
@@ -286,9 +293,11 @@ pub struct RpcTimer {
 }
 
 impl RpcTimer {
-    pub fn start(rpc: &'static str) -> Self {
+    /// Starts timing a call of `service`'s `rpc`; `metadata` may carry the caller's trace context.
+    pub fn start(service: &'static str, rpc: &'static str, metadata: &tonic::metadata::MetadataMap) -> Self {
         metrics::gauge!("seeq_requests_in_flight", "rpc" => rpc).increment(1.0);
-        Self { rpc, started: Instant::now(), done: false, log: RequestLog::default() }
+        let log = RequestLog { parent: super::trace::parent_of(metadata), ..Default::default() };
+        Self { service, rpc, started: Instant::now(), done: false, log }
     }
 
     /// The call's details for its log event, filled in by the handler as it learns them.
@@ -303,6 +312,7 @@ impl RpcTimer {
         let elapsed = self.started.elapsed();
         metrics::histogram!("seeq_request_duration_seconds", "rpc" => self.rpc).record(elapsed.as_secs_f64());
         log_request(self.rpc, &self.log, Some(elapsed), code, reason);
+        super::trace::export_call(self.service, self.rpc, &self.log, self.started, code, reason);
     }
 
     pub fn finish<T>(mut self, result: Result<T, Failure>) -> Result<Response<T>, Status> {

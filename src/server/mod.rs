@@ -7,6 +7,7 @@ pub mod auth;
 pub mod critic;
 pub mod metrics;
 pub mod status;
+pub mod trace;
 pub mod transport;
 
 use std::future::Future;

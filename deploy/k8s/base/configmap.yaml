@@ -47,6 +47,11 @@ data:
     http2_keepalive_interval_s = 30
     http2_keepalive_timeout_s = 10
 
+    # Traces: OpenTelemetry over OTLP/gRPC to the cluster's collector, for example
+    # "http://otel-collector.observability:4317". One trace per call (spans preprocess, queue, prefix, decode,
+    # suffix; a child of the caller's W3C traceparent). Empty: no traces.
+    otlp_endpoint = ""
+
     # On SIGTERM: stop accepting, finish in-flight requests for up to this long, exit 0. The Deployment's
     # terminationGracePeriodSeconds must exceed preStop sleep + this (validated).
     drain_timeout_s = 30

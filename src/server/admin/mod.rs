@@ -503,13 +503,15 @@ impl CheckpointApi {
     }
 }
 
+const CHECKPOINT_SERVICE: &str = "seeq.v1.CheckpointService";
+
 #[tonic::async_trait]
 impl CheckpointService for CheckpointApi {
     async fn push_checkpoint(
         &self,
         request: Request<Streaming<pb::PushCheckpointRequest>>,
     ) -> Result<Response<pb::PushCheckpointResponse>, Status> {
-        let timer = RpcTimer::start("PushCheckpoint");
+        let timer = RpcTimer::start(CHECKPOINT_SERVICE, "PushCheckpoint", request.metadata());
         let started = std::time::Instant::now();
         let result = self.push(request).await;
         super::metrics::record_push(started, &result);
@@ -524,16 +526,16 @@ impl CheckpointService for CheckpointApi {
 
     async fn list_checkpoints(
         &self,
-        _request: Request<pb::ListCheckpointsRequest>,
+        request: Request<pb::ListCheckpointsRequest>,
     ) -> Result<Response<pb::ListCheckpointsResponse>, Status> {
-        RpcTimer::start("ListCheckpoints").finish(Ok(self.list()))
+        RpcTimer::start(CHECKPOINT_SERVICE, "ListCheckpoints", request.metadata()).finish(Ok(self.list()))
     }
 
     async fn activate_checkpoint(
         &self,
         request: Request<pb::ActivateCheckpointRequest>,
     ) -> Result<Response<pb::ActivateCheckpointResponse>, Status> {
-        let timer = RpcTimer::start("ActivateCheckpoint");
+        let timer = RpcTimer::start(CHECKPOINT_SERVICE, "ActivateCheckpoint", request.metadata());
         let started = std::time::Instant::now();
         let result = self.activate(request.into_inner()).await;
         super::metrics::record_activation("activate", result.is_ok(), Some(started));
