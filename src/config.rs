@@ -32,17 +32,18 @@ pub fn load_layered<A: Layered>(args: A, file: Option<&Path>) -> anyhow::Result<
 /// Declares an options struct whose fields are all optional (`$args`: clap flags with env vars, and TOML
 /// keys) and the resolved struct (`$resolved`), from one field list: fields with a default resolve to it, fields
 /// after `optional` resolve to an `Option` (None when unset; an empty value, e.g. `tls_cert = ""`, also means
-/// unset).
+/// unset). A defaulted field may add clap settings with `#[arg(...)]` after its docs (a bool flag that needs no
+/// value: `#[arg(num_args = 0..=1, default_missing_value = "true")]`).
 macro_rules! layered_config {
     ($args:ident => $resolved:ident {
-        $( $(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr, $env:literal; )*
+        $( $(#[doc = $doc:literal])* $(#[arg($($arg:tt)*)])? $name:ident : $ty:ty = $default:expr, $env:literal; )*
     } optional {
         $( $(#[doc = $odoc:literal])* $oname:ident : $oty:ty, $oenv:literal; )*
     }) => {
         #[derive(Debug, Clone, Default, clap::Args, serde::Deserialize)]
         #[serde(deny_unknown_fields)]
         pub struct $args {
-            $( $(#[doc = $doc])* #[arg(long, env = $env)] pub $name: Option<$ty>, )*
+            $( $(#[doc = $doc])* #[arg(long, env = $env $(, $($arg)*)?)] pub $name: Option<$ty>, )*
             $( $(#[doc = $odoc])* #[arg(long, env = $oenv)]
                #[serde(default, deserialize_with = "crate::config::empty_as_none")] pub $oname: Option<$oty>, )*
         }

@@ -47,6 +47,9 @@ fn main() -> anyhow::Result<()> {
             seeq::train::synthetic::write_synthetic_dataset(&out, &spec)?;
             tracing::info!(dir = %out.display(), episodes, fps, "wrote a synthetic LeRobot v2.1 dataset");
         }
+        Command::Checkpoints { command } => {
+            tokio::runtime::Runtime::new()?.block_on(seeq::cli::checkpoints::run(command))?;
+        }
         Command::Score { model, request } => {
             let loaded = model.load()?;
             let out = seeq::cli::score::run(&loaded, &request)?;

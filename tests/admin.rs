@@ -965,3 +965,59 @@ async fn push_checkpoint_speaks_tls_and_waits_for_a_server_that_is_still_startin
     assert!(receipt.activated, "{receipt:?}");
     assert!(plaintext.is_err(), "a plaintext client cannot push to a TLS server");
 }
+
+/// `seeq checkpoints ...` against `t`'s server with `token_file`: (success, stdout, stderr).
+fn checkpoints_cli(t: &Admin, token_file: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_seeq"))
+        .arg("checkpoints")
+        .args(args)
+        .args(["--server", &format!("127.0.0.1:{}", t.server.grpc_port)])
+        .arg("--admin-token-file")
+        .arg(token_file)
+        .output()
+        .expect("seeq checkpoints runs");
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (out.status.success(), text(&out.stdout), text(&out.stderr))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_checkpoints_command_lists_activates_a_staged_push_and_rolls_it_back() {
+    let t = Admin::start(&[]).await;
+    let token = t._dir.path().join("admin-token");
+    let staged = PushOptions { stage_only: true, ..quick(1) };
+    let target = format!("127.0.0.1:{}", t.server.grpc_port);
+    let receipt = push::push_checkpoint(&target, ADMIN, shifted(0.25).path(), "step-1", &staged).await.unwrap();
+    assert!(!receipt.activated);
+    assert_eq!(t.scored().await.1, "checkpoint", "a staged push does not serve");
+
+    let (ok, out, err) = checkpoints_cli(&t, &token, &["list", "--json"]);
+    assert!(ok, "{err}");
+    let listed: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(listed["active_version"], "checkpoint");
+    let step1 = listed["checkpoints"].as_array().unwrap().iter().find(|c| c["version"] == "step-1").unwrap();
+    assert_eq!((step1["active"].as_bool(), step1["stored"].as_bool()), (Some(false), Some(true)));
+    assert_eq!(step1["sha256"], receipt.sha256.as_str());
+    let (ok, table, _) = checkpoints_cli(&t, &token, &["list"]);
+    assert!(ok);
+    let row = |version: &str| table.lines().find(|l| l.starts_with(version)).map(|l| l.split_whitespace().nth(1));
+    assert_eq!((row("step-1"), row("checkpoint")), (Some(Some("staged")), Some(Some("serving"))), "{table}");
+
+    let (ok, out, err) = checkpoints_cli(&t, &token, &["activate", "step-1"]);
+    assert!(ok, "{err}");
+    assert_eq!(out.trim(), "serving step-1 (was checkpoint)");
+    assert_eq!(t.scored().await.1, "step-1");
+
+    let (ok, out, err) = checkpoints_cli(&t, &token, &["rollback"]);
+    assert!(ok, "{err}");
+    assert_eq!(out.trim(), "rolled back: serving checkpoint (was step-1)");
+    assert_eq!(t.scored().await.1, "checkpoint");
+
+    let (ok, _, err) = checkpoints_cli(&t, &token, &["activate", "step-9"]);
+    assert!(!ok);
+    assert!(err.contains("NotFound") && err.contains("seeq checkpoints list"), "{err}");
+    let wrong = t._dir.path().join("wrong-token");
+    std::fs::write(&wrong, "not-the-admin-token-at-all\n").unwrap();
+    let (ok, _, err) = checkpoints_cli(&t, &wrong, &["list"]);
+    assert!(!ok);
+    assert!(err.contains("PermissionDenied") && err.contains("--admin-token-file"), "{err}");
+}

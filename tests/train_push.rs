@@ -53,7 +53,7 @@ async fn training_pushes_new_versions_while_a_robot_scores_without_a_single_fail
         })
     };
 
-    let cfg = TrainConfig { push_every: 2, ..train_config(dir.path(), "run", &server, &token) };
+    let cfg = TrainConfig { push_every: 2, activate: true, ..train_config(dir.path(), "run", &server, &token) };
     std::thread::spawn(move || Trainer::new(cfg).unwrap().run().unwrap()).join().expect("training finishes");
 
     let mut client = server.client().await;
@@ -136,6 +136,24 @@ async fn push_server(tls: bool) -> PushServer {
         TestServer::start(&fixture_checkpoint(), &args, &[]).await
     };
     PushServer { server, token, dir }
+}
+
+/// Without `activate`, a push stages: the version is stored and listed, and the fleet keeps its critic.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_push_without_activate_stages_the_checkpoint_and_the_served_version_stays() {
+    let s = push_server(false).await;
+    train(train_config(s.dir.path(), "staged", &s.server, &s.token)).expect("the run and its push succeed");
+    let mut client = s.server.client().await;
+    let info = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.model_version, "checkpoint", "a staged push does not change what is served");
+    let admin_token = std::fs::read_to_string(&s.token).unwrap();
+    let target = format!("127.0.0.1:{}", s.server.grpc_port);
+    let mut admin = seeq::push::AdminClient::connect(&target, admin_token.trim(), &Default::default()).await.unwrap();
+    let listed = admin.list().await.unwrap();
+    assert_eq!(listed.active_version, "checkpoint");
+    let staged: Vec<_> = listed.checkpoints.iter().filter(|c| c.version.starts_with("staged-")).collect();
+    assert_eq!(staged.len(), 1, "{:?}", listed.checkpoints);
+    assert!(staged[0].stored && !staged[0].active && staged[0].version.ends_with("-step-000004"));
 }
 
 /// Two runs whose `out` directories share a name push versions that do not collide.

@@ -9,11 +9,15 @@ if ! command -v cargo >/dev/null 2>&1 && [ -f "$HOME/.cargo/env" ]; then
   . "$HOME/.cargo/env"
 fi
 
-# strace: the checkpoint store's durability test traces the server's fsyncs and renames.
-if ! command -v strace >/dev/null 2>&1; then
-  echo "== installing strace"
+# System tools the tests drive: strace (the checkpoint store's durability test traces the server's fsyncs and
+# renames) and ffmpeg (training reads LeRobot video cameras, AV1 and H.264, through it).
+missing=()
+command -v strace >/dev/null 2>&1 || missing+=(strace)
+command -v ffmpeg >/dev/null 2>&1 || missing+=(ffmpeg)
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "== installing ${missing[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq strace >/dev/null
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 fi
 
 echo "== cargo fmt --check"

@@ -1,6 +1,7 @@
 //! The `seeq` command line.
 
 pub mod bench;
+pub mod checkpoints;
 pub mod score;
 
 use std::path::PathBuf;
@@ -86,6 +87,11 @@ pub enum Command {
         /// Cached candidates per frame.
         #[arg(long, default_value_t = 8)]
         candidates: usize,
+    },
+    /// List, activate or roll back the checkpoint versions of a running server (its admin service).
+    Checkpoints {
+        #[command(subcommand)]
+        command: checkpoints::CheckpointsCommand,
     },
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {

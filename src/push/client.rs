@@ -65,6 +65,18 @@ impl Default for PushOptions {
     }
 }
 
+impl PushOptions {
+    /// The defaults, trusting the CA certificate in the PEM file `ca_file` (which turns TLS on for a bare
+    /// host:port target too) and expecting the certificate to name `tls_name` instead of the target's host.
+    pub fn with_tls_files(ca_file: Option<&Path>, tls_name: Option<&str>) -> anyhow::Result<Self> {
+        let tls_ca_pem = match ca_file {
+            None => None,
+            Some(file) => Some(std::fs::read(file).map_err(|e| anyhow::anyhow!("reading {}: {e}", file.display()))?),
+        };
+        Ok(Self { tls_ca_pem, tls_domain: tls_name.map(String::from), ..Default::default() })
+    }
+}
+
 /// What the server answered to a successful push.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PushReceipt {
@@ -141,7 +153,7 @@ impl Failed {
 }
 
 /// Pushes the checkpoint at `dir` to the server at `target` (`host:port`, `http://host:port` or
-/// `https://host:port`) as `version`, with the admin token, retrying by `options.retry`; unless
+/// `https://host:port`; a bare host:port is TLS when `options` has a CA) as `version`, with the admin token, retrying by `options.retry`; unless
 /// `options.stage_only`, the server activates it once verified. Never panics; see [`PushError`] for what a
 /// failure carries.
 pub async fn push_checkpoint(
@@ -161,9 +173,7 @@ pub async fn push_checkpoint(
     };
     let local = |message: String| anyhow::Error::new(error(0, Failed::fatal(message)));
     super::validate_version(version).map_err(local)?;
-    let auth: tonic::metadata::MetadataValue<_> = format!("Bearer {admin_token}")
-        .parse()
-        .map_err(|_| local("the admin token has characters that cannot go in gRPC metadata".into()))?;
+    let auth = bearer(admin_token).map_err(local)?;
     let files = checkpoint_files(dir).map_err(|e| local(format!("{e:#}")))?;
     let started = Instant::now();
     let mut digest: Option<(String, u64)> = None;
@@ -211,6 +221,77 @@ pub async fn push_checkpoint(
     }
 }
 
+/// Connects to the CheckpointService at `target` with `options`' timeouts and TLS settings.
+async fn connect(target: &str, options: &PushOptions) -> Result<CheckpointServiceClient<Channel>, Failed> {
+    // With a CA to trust, a bare host:port means TLS.
+    let url = match (target.contains("://"), options.tls_ca_pem.is_some()) {
+        (true, _) => target.to_string(),
+        (false, true) => format!("https://{target}"),
+        (false, false) => format!("http://{target}"),
+    };
+    let mut endpoint = Channel::from_shared(url.clone())
+        .map_err(|e| Failed::fatal(format!("bad target {url:?}: {e}")))?
+        .connect_timeout(options.connect_timeout)
+        .tcp_nodelay(true);
+    if url.starts_with("https://") {
+        let mut tls = match &options.tls_ca_pem {
+            Some(pem) => ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)),
+            None => ClientTlsConfig::new().with_webpki_roots(),
+        };
+        if let Some(domain) = &options.tls_domain {
+            tls = tls.domain_name(domain);
+        }
+        endpoint = endpoint.tls_config(tls).map_err(|e| Failed::fatal(format!("TLS settings: {e}")))?;
+    }
+    let limit = options.connect_timeout.saturating_mul(2);
+    let channel = tokio::time::timeout(limit, endpoint.connect())
+        .await
+        .map_err(|_| Failed::retry(format!("connecting to {url}: no connection within {limit:?}")))?
+        .map_err(|e| Failed::retry(format!("connecting to {url}: {}", error_chain(&e))))?;
+    Ok(CheckpointServiceClient::new(channel)
+        .max_decoding_message_size(16 << 20)
+        .max_encoding_message_size(options.chunk_bytes.max(1) + (64 << 10)))
+}
+
+fn bearer(admin_token: &str) -> Result<tonic::metadata::MetadataValue<tonic::metadata::Ascii>, String> {
+    format!("Bearer {admin_token}")
+        .parse()
+        .map_err(|_| "the admin token has characters that cannot go in gRPC metadata".to_string())
+}
+
+/// A connection to a server's CheckpointService as its admin, for listing and activating versions (pushes go
+/// through [`push_checkpoint`], which retries). Calls are made once; their errors are the server's statuses.
+pub struct AdminClient {
+    client: CheckpointServiceClient<Channel>,
+    auth: tonic::metadata::MetadataValue<tonic::metadata::Ascii>,
+}
+
+impl AdminClient {
+    /// Connects to `target` (`host:port`, `http://host:port` or `https://host:port`) with `options`' connect
+    /// timeout and TLS settings.
+    pub async fn connect(target: &str, admin_token: &str, options: &PushOptions) -> anyhow::Result<Self> {
+        let auth = bearer(admin_token).map_err(anyhow::Error::msg)?;
+        let client = connect(target, options).await.map_err(|f| anyhow::anyhow!(f.message))?;
+        Ok(Self { client, auth })
+    }
+
+    fn request<T>(&self, message: T) -> tonic::Request<T> {
+        let mut request = tonic::Request::new(message);
+        request.metadata_mut().insert("authorization", self.auth.clone());
+        request
+    }
+
+    pub async fn list(&mut self) -> Result<pb::ListCheckpointsResponse, tonic::Status> {
+        let request = self.request(pb::ListCheckpointsRequest {});
+        Ok(self.client.list_checkpoints(request).await?.into_inner())
+    }
+
+    pub async fn activate(&mut self, version: &str) -> Result<pb::ActivateCheckpointResponse, tonic::Status> {
+        let request = self.request(pb::ActivateCheckpointRequest { version: version.into() });
+        Ok(self.client.activate_checkpoint(request).await?.into_inner())
+    }
+}
+
 struct Attempt<'a> {
     target: &'a str,
     auth: &'a tonic::metadata::MetadataValue<tonic::metadata::Ascii>,
@@ -226,34 +307,8 @@ impl Attempt<'_> {
         request
     }
 
-    async fn connect(&self) -> Result<CheckpointServiceClient<Channel>, Failed> {
-        let url = if self.target.contains("://") { self.target.to_string() } else { format!("http://{}", self.target) };
-        let mut endpoint = Channel::from_shared(url.clone())
-            .map_err(|e| Failed::fatal(format!("bad target {url:?}: {e}")))?
-            .connect_timeout(self.options.connect_timeout)
-            .tcp_nodelay(true);
-        if url.starts_with("https://") {
-            let mut tls = match &self.options.tls_ca_pem {
-                Some(pem) => ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)),
-                None => ClientTlsConfig::new().with_webpki_roots(),
-            };
-            if let Some(domain) = &self.options.tls_domain {
-                tls = tls.domain_name(domain);
-            }
-            endpoint = endpoint.tls_config(tls).map_err(|e| Failed::fatal(format!("TLS settings: {e}")))?;
-        }
-        let limit = self.options.connect_timeout.saturating_mul(2);
-        let channel = tokio::time::timeout(limit, endpoint.connect())
-            .await
-            .map_err(|_| Failed::retry(format!("connecting to {url}: no connection within {limit:?}")))?
-            .map_err(|e| Failed::retry(format!("connecting to {url}: {}", error_chain(&e))))?;
-        Ok(CheckpointServiceClient::new(channel)
-            .max_decoding_message_size(16 << 20)
-            .max_encoding_message_size(self.options.chunk_bytes.max(1) + (64 << 10)))
-    }
-
     async fn run(&self, sha256: &str, size: u64) -> Result<PushReceipt, Failed> {
-        let mut client = self.connect().await?;
+        let mut client = connect(self.target, self.options).await?;
         let receipt = |activated, previous_version, already_stored| PushReceipt {
             version: self.version.to_string(),
             activated,

@@ -12,7 +12,7 @@ pub mod client;
 use std::path::Path;
 
 pub use archive::{archive_bytes, archive_digest, checkpoint_files, unpack, write_archive, UnpackError};
-pub use client::{push_checkpoint, PushError, PushOptions, PushReceipt};
+pub use client::{push_checkpoint, AdminClient, PushError, PushOptions, PushReceipt};
 
 /// Largest chunk message the server decodes.
 pub const MAX_CHUNK_BYTES: usize = 4 << 20;

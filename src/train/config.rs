@@ -71,6 +71,10 @@ layered_config! { TrainArgs => TrainConfig {
     subtask_column: String = "subtask_annotation".into(), "SEEQ_TRAIN_SUBTASK_COLUMN";
     /// Push (and save) every this many steps; 0 = only at the end.
     push_every: usize = 0, "SEEQ_TRAIN_PUSH_EVERY";
+    /// Serve each pushed checkpoint as soon as the server has verified it; false (the default): pushes only
+    /// stage them (listed by `seeq checkpoints list`, activated by hand with `seeq checkpoints activate`).
+    #[arg(num_args = 0..=1, default_missing_value = "true")]
+    activate: bool = false, "SEEQ_TRAIN_ACTIVATE";
     /// fail: exit non-zero when the final push fails (after its retries); warn: log it and exit 0.
     /// Intermediate pushes that fail are logged and never stop training.
     push_failure: PushFailure = PushFailure::Fail, "SEEQ_TRAIN_PUSH_FAILURE";

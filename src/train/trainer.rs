@@ -537,7 +537,7 @@ impl Trainer {
         let runtime = tokio::runtime::Runtime::new()?;
         // Pushes run one after the other: each waits for the one before, so only the last is held here.
         let mut last_push: Option<tokio::task::JoinHandle<anyhow::Result<()>>> = None;
-        let push_target = self.push_target();
+        let push_target = self.cfg.push.clone();
         let admin_token = match &self.cfg.admin_token_file {
             None => String::new(),
             Some(file) => {
@@ -608,20 +608,12 @@ impl Trainer {
         Ok(history)
     }
 
-    /// Where to push, if anywhere: with a CA file, a bare host:port means https.
-    fn push_target(&self) -> Option<String> {
-        let target = self.cfg.push.clone()?;
-        let tls = self.cfg.push_ca_file.is_some() && !target.contains("://");
-        Some(if tls { format!("https://{target}") } else { target })
-    }
-
     fn push_options(&self) -> anyhow::Result<crate::push::PushOptions> {
-        let tls_ca_pem = match &self.cfg.push_ca_file {
-            None => None,
-            Some(file) => {
-                Some(std::fs::read(file).with_context(|| format!("reading push_ca_file {}", file.display()))?)
-            }
-        };
-        Ok(crate::push::PushOptions { tls_ca_pem, tls_domain: self.cfg.push_tls_name.clone(), ..Default::default() })
+        let options = crate::push::PushOptions::with_tls_files(
+            self.cfg.push_ca_file.as_deref(),
+            self.cfg.push_tls_name.as_deref(),
+        )
+        .context("push_ca_file")?;
+        Ok(crate::push::PushOptions { stage_only: !self.cfg.activate, ..options })
     }
 }
