@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use seeq::train::chunks::{self, ACTION_DIM};
-use seeq::train::dataset::{DatasetSpec, LeRobotDataset};
+use seeq::train::dataset::{ColumnMapping, DatasetSpec, FrameImage, LeRobotDataset};
 use seeq::train::objective::{transition, Clock, Objective};
 use seeq::train::synthetic::{write_synthetic_dataset, SyntheticSpec, PLACEHOLDER_SUBTASK};
 use serde_json::Value;
@@ -25,6 +25,14 @@ fn open(root: &Path) -> LeRobotDataset {
 
 fn open_err(spec: &DatasetSpec) -> String {
     format!("{:#}", LeRobotDataset::open(spec).expect_err("open should fail"))
+}
+
+/// The stored bytes of an image feature's frame.
+fn encoded(image: &FrameImage) -> &[u8] {
+    match image {
+        FrameImage::Encoded(bytes) => bytes,
+        other => panic!("expected encoded image bytes, got {other:?}"),
+    }
 }
 
 fn edit_json(path: &Path, f: impl FnOnce(&mut Value)) {
@@ -86,7 +94,8 @@ fn check_roundtrip(fps: u32, lengths: Vec<usize>) {
         assert_eq!(images.iter().map(|(c, _)| c.as_str()).collect::<Vec<_>>(), CAMERAS);
         let n = lengths[e];
         let expect = (frame as f64 / (n - 1) as f64 * 255.0).round() as u8;
-        for (camera, png) in &images {
+        for (camera, image) in &images {
+            let png = encoded(image);
             assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{camera}");
             assert_eq!(progress_level(png, frame), expect, "episode {e} frame {frame} {camera}");
         }
@@ -245,7 +254,7 @@ fn missing_columns_are_named() {
     let (dir, _) = write(30, vec![20]);
     // Not a feature at all.
     let mut spec = DatasetSpec::new(dir.path());
-    spec.action_column = "actions".into();
+    spec.action_column = ColumnMapping::column("actions");
     let err = open_err(&spec);
     assert!(err.contains("\"actions\"") && err.contains("info.json"), "{err}");
     // Declared in info.json but absent from the parquet file.
@@ -253,7 +262,7 @@ fn missing_columns_are_named() {
         v["features"]["observation.eef"] = serde_json::json!({"dtype": "float32", "shape": [14], "names": null});
     });
     let mut spec = DatasetSpec::new(dir.path());
-    spec.state_column = "observation.eef".into();
+    spec.state_column = ColumnMapping::column("observation.eef");
     let err = open_err(&spec);
     assert!(err.contains("episode_000000.parquet") && err.contains("missing column \"observation.eef\""), "{err}");
     // A subtask column under another name than the spec's.
@@ -319,7 +328,7 @@ fn wrong_candidate_shapes_are_named() {
 }
 
 #[test]
-fn video_features_need_ffmpeg() {
+fn video_features_need_ffmpeg_and_their_files() {
     let (dir, _) = write(30, vec![20]);
     edit_json(&dir.path().join("meta/info.json"), |v| {
         v["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4".into();
@@ -328,12 +337,16 @@ fn video_features_need_ffmpeg() {
             "info": {"video.fps": 30.0, "video.codec": "av1"}
         });
     });
-    let err = open_err(&DatasetSpec::new(dir.path()));
-    assert!(err.contains("\"observation.images.cam_high\"") && err.contains("ffmpeg"), "{err}");
-    if seeq::train::dataset::find_ffmpeg().is_none() {
-        assert!(err.contains("install ffmpeg"), "{err}");
-    }
+    // No ffmpeg where it is looked for: the error says how to install it.
+    let spec = DatasetSpec { ffmpeg: Some(dir.path().join("no-ffmpeg")), ..DatasetSpec::new(dir.path()) };
+    let err = open_err(&spec);
+    assert!(err.contains("\"observation.images.cam_high\"") && err.contains("apt-get install ffmpeg"), "{err}");
+    assert!(err.contains("no-ffmpeg"), "{err}");
+    // An ffmpeg there (any file: opening fails before anything is decoded), the mp4 missing: the file is named.
+    let spec = DatasetSpec { ffmpeg: Some(std::env::current_exe().unwrap()), ..DatasetSpec::new(dir.path()) };
+    let err = open_err(&spec);
     assert!(err.contains("videos/chunk-000/observation.images.cam_high/episode_000000.mp4"), "{err}");
+    assert!(err.contains("missing") && err.contains("\"observation.images.cam_high\""), "{err}");
     // Mapping only image features reads the dataset.
     let spec = DatasetSpec::new(dir.path()).with_camera("base_0_rgb", "observation.images.base_0_rgb");
     let ds = LeRobotDataset::open(&spec).unwrap();
@@ -353,7 +366,7 @@ fn explicit_camera_mapping() {
     // base_0_rgb now shows the left wrist camera's frames.
     let auto = open(dir.path());
     let auto_images = auto.frame_images(0, 7).unwrap();
-    assert_eq!(images[0].1, auto_images[1].1);
+    assert_eq!(encoded(&images[0].1), encoded(&auto_images[1].1));
 
     let spec = DatasetSpec::new(dir.path()).with_camera("base_0_rgb", "observation.images.cam_high");
     let err = open_err(&spec);

@@ -280,3 +280,75 @@ fn micro_batches_give_the_same_step_as_the_whole_batch() {
 fn saved_checkpoint(out: &Path, step: usize) -> std::path::PathBuf {
     out.join("checkpoints").join(format!("step-{step:06}"))
 }
+
+/// A run leaves what labs read: metrics.jsonl and TensorBoard scalars equal to the steps it took, the newest
+/// `keep` checkpoints of those saved every `save_every` steps, `last` pointing at the newest, and beside each
+/// checkpoint the resolved config, which `--config` loads back to the same run.
+#[test]
+fn a_run_writes_its_metrics_tensorboard_events_and_keeps_the_newest_checkpoints_with_their_config() {
+    use seeq::train::run_log::{metrics_path, tensorboard_dir};
+    use seeq::train::tfevents::{read_events, What};
+    use seeq::train::trainer::{checkpoints_dir, TRAIN_CONFIG_FILE};
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 30);
+    let out = dir.path().join("run");
+    let cfg = TrainConfig {
+        steps: 6,
+        batch_size: 2,
+        trainable: Trainable::Heads,
+        log_every: 1,
+        save_every: 2,
+        keep: 2,
+        ..config(&root, &out)
+    };
+    let history = Trainer::new(cfg.clone()).unwrap().run().unwrap();
+    assert_eq!(history.len(), 6);
+
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(metrics_path(&out))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 6, "one record per logged step");
+    for (line, stats) in lines.iter().zip(&history) {
+        assert_eq!(line["step"].as_u64(), Some(stats.step as u64));
+        // serde_json's default float parsing may differ from the printed value in the last digit.
+        let close = |key: &str, want: f64| (line[key].as_f64().unwrap() - want).abs() <= 1e-12 * want.abs().max(1.0);
+        assert!(close("td_loss", stats.td_loss) && close("q_std", stats.q_std), "{line} vs {stats:?}");
+        assert!(stats.q_std > 0.0 && stats.td_target_mean.is_finite() && stats.loss >= stats.td_loss);
+    }
+
+    let event_files: Vec<_> = std::fs::read_dir(tensorboard_dir(&out)).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(event_files.len(), 1);
+    let td: Vec<(i64, f32)> = read_events(&event_files[0])
+        .unwrap()
+        .into_iter()
+        .filter_map(|e| match e.what {
+            Some(What::Summary(s)) => {
+                s.value.iter().find(|v| v.tag == "loss/td").and_then(|v| v.simple_value).map(|v| (e.step, v))
+            }
+            _ => None,
+        })
+        .collect();
+    let want: Vec<(i64, f32)> = history.iter().map(|s| (s.step as i64, s.td_loss as f32)).collect();
+    assert_eq!(td, want);
+    for plot in ["loss.png", "q.png"] {
+        let png = std::fs::read(seeq::train::run_log::plots_dir(&out).join(plot)).unwrap();
+        let decoded = image::load_from_memory(&png).unwrap();
+        assert_eq!((decoded.width(), decoded.height()), (960, 540), "{plot}");
+    }
+
+    let checkpoints = checkpoints_dir(&out);
+    let mut saved: Vec<String> = std::fs::read_dir(&checkpoints)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("step-"))
+        .collect();
+    saved.sort();
+    assert_eq!(saved, ["step-000004", "step-000006"], "the newest 2 of steps 2, 4, 6");
+    assert_eq!(std::fs::read_link(checkpoints.join("last")).unwrap(), Path::new("step-000006"));
+    let written = checkpoints.join("last").join(TRAIN_CONFIG_FILE);
+    let reloaded: TrainConfig = load_layered(TrainArgs::default(), Some(&written)).unwrap();
+    assert_eq!(reloaded, cfg, "the saved config is the run's, loadable with --config");
+}

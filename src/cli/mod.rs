@@ -65,7 +65,7 @@ pub enum Command {
     /// Fleet load generator: K robots replanning at R Hz against a server (or, with no --target, an
     /// in-process server with and without batching, side by side).
     Bench(bench::BenchArgs),
-    /// Finetune a critic on a LeRobot v2.1 dataset (TD-BoN + next-token loss by default) and push its
+    /// Finetune a critic on a LeRobot v3.0 or v2.1 dataset (TD-BoN + next-token loss by default) and push its
     /// checkpoints to a running server.
     Train {
         /// TOML config file (see config/train.toml); CLI flags and env vars override it.

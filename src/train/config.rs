@@ -3,9 +3,12 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
+
 use crate::config::layered_config;
 use crate::load::DeviceSpec;
 
+use super::dataset::ColumnMapping;
 use super::objective::Objective;
 
 /// Which weights the optimiser updates.
@@ -63,14 +66,25 @@ layered_config! { TrainArgs => TrainConfig {
     reference_hz: f64 = 150.0, "SEEQ_TRAIN_REFERENCE_HZ";
     /// full, freeze-vision or heads.
     trainable: Trainable = Trainable::Full, "SEEQ_TRAIN_TRAINABLE";
-    /// Dataset column of absolute EEF actions.
+    /// Dataset column of absolute EEF actions, or slices of several joined by `+`, concatenated in order:
+    /// `COLUMN` (all of it) or `COLUMN[START:END]` (a half-open range; a shape-[1] column is 1 wide), e.g.
+    /// `eef_sim_pose_action[0:6]+action[6:7]+eef_sim_pose_action[6:12]+action[13:14]` or
+    /// `left_eef_pose_action+left_gripper_action+right_eef_pose_action+right_gripper_action`. The total width
+    /// must be the critic's action dim (14).
     action_column: String = "action".into(), "SEEQ_TRAIN_ACTION_COLUMN";
-    /// Dataset column of the current EEF state.
+    /// Dataset column of the current EEF state, or slices of several joined by `+` (the syntax of
+    /// `action_column`), as wide as the actions.
     state_column: String = "observation.state".into(), "SEEQ_TRAIN_STATE_COLUMN";
     /// Per-frame subtask annotation column.
     subtask_column: String = "subtask_annotation".into(), "SEEQ_TRAIN_SUBTASK_COLUMN";
     /// Push (and save) every this many steps; 0 = only at the end.
     push_every: usize = 0, "SEEQ_TRAIN_PUSH_EVERY";
+    /// Also save a checkpoint (out/checkpoints/step-NNNNNN, with `last` pointing at the newest) every this many
+    /// steps; 0 = only at pushes and at the end.
+    save_every: usize = 0, "SEEQ_TRAIN_SAVE_EVERY";
+    /// Keep the newest this many saved checkpoints, deleting older ones (never one still being pushed); 0 =
+    /// keep all.
+    keep: usize = 0, "SEEQ_TRAIN_KEEP";
     /// Serve each pushed checkpoint as soon as the server has verified it; false (the default): pushes only
     /// stage them (listed by `seeq checkpoints list`, activated by hand with `seeq checkpoints activate`).
     #[arg(num_args = 0..=1, default_missing_value = "true")]
@@ -91,7 +105,8 @@ layered_config! { TrainArgs => TrainConfig {
     init: String, "SEEQ_TRAIN_INIT";
     /// Norm-stats embodiment of the dataset's actions; unset = the checkpoint's only embodiment.
     embodiment: String, "SEEQ_TRAIN_EMBODIMENT";
-    /// Camera mapping `critic_camera=dataset_feature,...`; unset = features named observation.images.<camera>.
+    /// Camera mapping `critic_camera=dataset_feature,...` (image or video features; video is decoded with
+    /// ffmpeg); unset = features named observation.images.<camera>.
     cameras: String, "SEEQ_TRAIN_CAMERAS";
     /// Server to push checkpoints to (host:port, or https://host:port for TLS); unset = no pushes.
     push: String, "SEEQ_TRAIN_PUSH";
@@ -120,6 +135,16 @@ impl TrainConfig {
             })
             .collect()
     }
+
+    /// `action_column`, parsed.
+    pub fn action_mapping(&self) -> anyhow::Result<ColumnMapping> {
+        ColumnMapping::parse(&self.action_column).context("action_column")
+    }
+
+    /// `state_column`, parsed.
+    pub fn state_mapping(&self) -> anyhow::Result<ColumnMapping> {
+        ColumnMapping::parse(&self.state_column).context("state_column")
+    }
 }
 
 #[cfg(test)]
@@ -143,5 +168,15 @@ mod tests {
         assert_eq!(cfg.camera_map().unwrap()[1], ("left_wrist_0_rgb".into(), "observation.images.left".into()));
         let bad = TrainConfig { cameras: Some("oops".into()), ..Default::default() };
         assert!(bad.camera_map().is_err());
+    }
+
+    #[test]
+    fn column_mappings_parse_with_the_key_named() {
+        let cfg = TrainConfig { state_column: "left_state+right_state[0:7]".into(), ..Default::default() };
+        assert_eq!(cfg.state_mapping().unwrap().to_string(), "left_state+right_state[0:7]");
+        assert_eq!(cfg.action_mapping().unwrap(), ColumnMapping::column("action"));
+        let bad = TrainConfig { action_column: "action[0:".into(), ..Default::default() };
+        let err = format!("{:#}", bad.action_mapping().unwrap_err());
+        assert!(err.starts_with("action_column: ") && err.contains("\"action[0:\""), "{err}");
     }
 }

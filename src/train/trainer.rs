@@ -19,20 +19,22 @@ use super::config::{PushFailure, TrainConfig, Trainable};
 use super::dataset::{CachedCandidates, DatasetSpec, LeRobotDataset};
 use super::objective::{transition, Backup, Clock, ObjectiveSpec, Scope, Transition};
 use super::optim::{ema_update, AdamW, AdamWParams, CosineSchedule};
+use super::run_log::RunLog;
+pub use super::run_log::StepStats;
 use crate::load::CheckpointSource;
-use crate::model::checkpoint::write::{write_checkpoint, CheckpointContents};
+use crate::model::checkpoint::write::{write_files, CheckpointContents};
 use crate::model::config::TrainedFrom;
 use crate::model::{CheckpointConfig, Critic, CriticInput, TensorPrefixes};
-use crate::preprocess::{ImageData, Preprocessor, RawCandidates, RawObservation};
+use crate::preprocess::{Preprocessor, RawCandidates, RawObservation};
 
-/// Losses of one step.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StepStats {
-    pub step: usize,
-    pub td_loss: f64,
-    pub ntp_loss: f64,
-    pub lr: f64,
-    pub grad_norm: f64,
+/// What one micro-batch's forward and backward pass gave: its gradients, its share of the losses, and the
+/// Q-values and TD targets of its transitions.
+struct MicroBatch {
+    grads: GradStore,
+    td: f64,
+    ntp: f64,
+    q: Vec<f32>,
+    targets: Vec<f64>,
 }
 
 /// A sample: frame `frame` of episode `episode` (indices into the dataset's episode list).
@@ -68,6 +70,14 @@ pub struct Trainer {
     run: String,
     /// What this run trains from, recorded in every checkpoint it writes.
     lineage: TrainedFrom,
+}
+
+/// The resolved training config written beside each checkpoint.
+pub const TRAIN_CONFIG_FILE: &str = "train.toml";
+
+/// `out/checkpoints`: `step-NNNNNN/` per saved checkpoint, and `last`, a symlink to the newest.
+pub fn checkpoints_dir(out: &Path) -> PathBuf {
+    out.join("checkpoints")
 }
 
 /// The name of the `out` directory, which starts every run's name.
@@ -147,8 +157,8 @@ impl Trainer {
 
         let dataset_dir = cfg.dataset.clone().context("set `dataset` (--dataset DIR)")?;
         let mut ds_spec = DatasetSpec::new(&dataset_dir);
-        ds_spec.action_column = cfg.action_column.clone();
-        ds_spec.state_column = cfg.state_column.clone();
+        ds_spec.action_column = cfg.action_mapping()?;
+        ds_spec.state_column = cfg.state_mapping()?;
         ds_spec.subtask_column = cfg.subtask_column.clone();
         for (camera, feature) in cfg.camera_map()? {
             ds_spec = ds_spec.with_camera(camera, feature);
@@ -156,7 +166,20 @@ impl Trainer {
         let dataset =
             LeRobotDataset::open(&ds_spec).with_context(|| format!("opening dataset {}", dataset_dir.display()))?;
         if dataset.action_dim != model_cfg.seeq.action_dim || model_cfg.seeq.action_dim != ACTION_DIM {
-            bail!("dataset actions are {}-D, the critic's are {}-D", dataset.action_dim, model_cfg.seeq.action_dim);
+            bail!(
+                "action_column {:?} gives {}-D actions, the critic's are {}-D",
+                cfg.action_column,
+                dataset.action_dim,
+                model_cfg.seeq.action_dim
+            );
+        }
+        if dataset.state_dim != dataset.action_dim {
+            bail!(
+                "state_column {:?} gives {}-D states, but the actions are {}-D (chunks are actions relative to the state)",
+                cfg.state_column,
+                dataset.state_dim,
+                dataset.action_dim
+            );
         }
         let samples: Vec<Sample> = dataset
             .episodes
@@ -300,7 +323,7 @@ impl Trainer {
         let obs = RawObservation {
             task: &ep.task,
             embodiment: &self.embodiment,
-            images: images.iter().map(|(c, b)| (c.as_str(), ImageData::Encoded(b))).collect(),
+            images: images.iter().map(|(c, image)| (c.as_str(), image.image_data())).collect(),
         };
         let subtask = ep.subtask_text(&self.dataset.subtasks, sample.frame).unwrap_or("");
         let raw = RawCandidates {
@@ -363,7 +386,7 @@ impl Trainer {
     }
 
     /// Loss gradients of one micro-batch, with its losses weighted by `weight` (its share of the batch).
-    fn micro_batch(&self, batch: &[Sample], weight: f64) -> anyhow::Result<(GradStore, f64, f64)> {
+    fn micro_batch(&self, batch: &[Sample], weight: f64) -> anyhow::Result<MicroBatch> {
         let horizon = self.model_cfg.seeq.action_horizon;
         let targets = self.targets(batch)?;
         let inputs = batch
@@ -377,6 +400,7 @@ impl Trainer {
         let candidates: Vec<_> = inputs.iter().map(|i| i.candidates.as_ref()).collect();
         let q = self.online.score_tensor(&prefix, &candidates)?;
         let y = Tensor::new(targets.iter().map(|&v| v as f32).collect::<Vec<_>>().as_slice(), &self.device)?;
+        let q_values: Vec<f32> = q.to_dtype(DType::F32)?.to_vec1()?;
         let td = (q - y)?.sqr()?.mean_all()?;
         let (loss, ntp) = if self.spec.ntp_weight > 0.0 {
             let ntp = self.online.subtask_nll(&prefix)?;
@@ -385,7 +409,7 @@ impl Trainer {
             (td.clone(), 0.0)
         };
         let grads = (loss * weight)?.backward()?;
-        Ok((grads, td.to_scalar::<f32>()? as f64 * weight, ntp * weight))
+        Ok(MicroBatch { grads, td: td.to_scalar::<f32>()? as f64 * weight, ntp: ntp * weight, q: q_values, targets })
     }
 
     /// One optimiser step on a random batch, in micro-batches of `micro_batch_size` whose gradients add up
@@ -398,10 +422,14 @@ impl Trainer {
             m => m.min(batch.len()),
         };
         let (mut grads, mut td_loss, mut ntp_loss): (Option<GradStore>, f64, f64) = (None, 0.0, 0.0);
+        let (mut q, mut targets) = (Vec::new(), Vec::new());
         for part in batch.chunks(micro) {
-            let (g, td, ntp) = self.micro_batch(part, part.len() as f64 / batch.len() as f64)?;
+            let MicroBatch { grads: g, td, ntp, q: part_q, targets: part_targets } =
+                self.micro_batch(part, part.len() as f64 / batch.len() as f64)?;
             td_loss += td;
             ntp_loss += ntp;
+            q.extend(part_q.into_iter().map(f64::from));
+            targets.extend(part_targets);
             grads = Some(match grads {
                 None => g,
                 Some(mut acc) => {
@@ -429,7 +457,20 @@ impl Trainer {
             .collect();
         ema_update(&pairs, self.cfg.ema_tau)?;
         self.step += 1;
-        Ok(StepStats { step: self.step, td_loss, ntp_loss, lr, grad_norm })
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let q_mean = mean(&q);
+        let q_std = (q.iter().map(|x| (x - q_mean).powi(2)).sum::<f64>() / q.len().max(1) as f64).sqrt();
+        Ok(StepStats {
+            step: self.step,
+            td_loss,
+            ntp_loss,
+            loss: td_loss + self.spec.ntp_weight * ntp_loss,
+            lr,
+            grad_norm,
+            td_target_mean: mean(&targets),
+            q_mean,
+            q_std,
+        })
     }
 
     /// Tensors of the target network by checkpoint name.
@@ -441,26 +482,54 @@ impl Trainer {
             .collect()
     }
 
-    /// Writes the target network with its lineage as a checkpoint directory `out/checkpoints/step-NNNNNN`, and
-    /// returns it with the version it is pushed as, `<run>-step-NNNNNN`.
+    /// Writes the target network with its lineage as a checkpoint directory `out/checkpoints/step-NNNNNN`, with
+    /// the run's resolved training config beside it (`train.toml`, loadable with `--config`), points
+    /// `out/checkpoints/last` at it, and returns it with the version it is pushed as, `<run>-step-NNNNNN`.
     pub fn save_checkpoint(&self) -> anyhow::Result<(String, PathBuf)> {
         let version = format!("{}-step-{:06}", self.run, self.step);
-        let dir = self.cfg.out.join("checkpoints").join(format!("step-{:06}", self.step));
+        let name = format!("step-{:06}", self.step);
+        let checkpoints = checkpoints_dir(&self.cfg.out);
+        let dir = checkpoints.join(&name);
         let tokenizer_json = std::fs::read(&self.source.files.tokenizer)?;
         let norm_stats_json = std::fs::read(&self.source.files.norm_stats)?;
         let mut config = self.model_cfg.clone();
         config.seeq.trained = Some(TrainedFrom { steps: self.step as u64, ..self.lineage.clone() });
-        write_checkpoint(
-            &dir,
-            &CheckpointContents {
-                config: &config,
-                tensors: &self.target_tensors(),
-                tokenizer_json: &tokenizer_json,
-                norm_stats_json: &norm_stats_json,
-            },
-        )?;
+        let contents = CheckpointContents {
+            config: &config,
+            tensors: &self.target_tensors(),
+            tokenizer_json: &tokenizer_json,
+            norm_stats_json: &norm_stats_json,
+        };
+        let train_toml = toml::to_string(&self.cfg).context("the training config as TOML")?;
+        crate::durable::write_dir(&dir, |staging| {
+            write_files(staging, &contents)?;
+            Ok(std::fs::write(staging.join(TRAIN_CONFIG_FILE), train_toml)?)
+        })
+        .with_context(|| format!("writing checkpoint {}", dir.display()))?;
+        crate::durable::point_symlink(&checkpoints.join("last"), Path::new(&name))
+            .with_context(|| format!("pointing {}/last at {name}", checkpoints.display()))?;
         self.save_resume()?;
         Ok((version, dir))
+    }
+
+    /// Deletes the oldest `out/checkpoints/step-*` beyond the newest `keep` (0: keep all), except those in
+    /// `busy` (a push still reading them).
+    fn prune_checkpoints(&self, busy: &std::collections::HashSet<PathBuf>) -> anyhow::Result<()> {
+        if self.cfg.keep == 0 {
+            return Ok(());
+        }
+        let checkpoints = checkpoints_dir(&self.cfg.out);
+        let mut steps: Vec<PathBuf> = std::fs::read_dir(&checkpoints)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")) && p.is_dir())
+            .collect();
+        steps.sort();
+        let old = steps.len().saturating_sub(self.cfg.keep);
+        for dir in steps.into_iter().take(old).filter(|d| !busy.contains(d)) {
+            std::fs::remove_dir_all(&dir).with_context(|| format!("removing old checkpoint {}", dir.display()))?;
+            tracing::info!(dir = %dir.display(), keep = self.cfg.keep, "removed an old checkpoint");
+        }
+        Ok(())
     }
 
     /// This run's name, which its pushed versions start with.
@@ -530,13 +599,17 @@ impl Trainer {
         Ok(())
     }
 
-    /// Trains to `steps`, saving and pushing every `push_every` steps and at the end. Pushes run in the
-    /// background, one after the other, with retries; a failed intermediate push is logged and training goes
-    /// on. A failed final push is an error (`push_failure = fail`, the default) or a warning (`warn`).
+    /// Trains to `steps`, logging every `log_every` steps (`out/metrics.jsonl`, TensorBoard events, progress),
+    /// saving every `save_every` and `push_every` steps and at the end (keeping the newest `keep`), and pushing
+    /// every `push_every` steps and at the end. Pushes run in the background, one after the other, with
+    /// retries; a failed intermediate push is logged and training goes on. A failed final push is an error
+    /// (`push_failure = fail`, the default) or a warning (`warn`).
     pub fn run(&mut self) -> anyhow::Result<Vec<StepStats>> {
         let runtime = tokio::runtime::Runtime::new()?;
         // Pushes run one after the other: each waits for the one before, so only the last is held here.
         let mut last_push: Option<tokio::task::JoinHandle<anyhow::Result<()>>> = None;
+        // Checkpoints a push has yet to read, which pruning must leave alone.
+        let pushing: Arc<std::sync::Mutex<std::collections::HashSet<PathBuf>>> = Arc::default();
         let push_target = self.cfg.push.clone();
         let admin_token = match &self.cfg.admin_token_file {
             None => String::new(),
@@ -548,43 +621,41 @@ impl Trainer {
         let mut history = Vec::new();
         let started = Instant::now();
         let first = self.step;
+        let mut log = RunLog::open(&self.cfg.out, first, self.cfg.steps)?;
+        let every = |n: usize, step: usize| n > 0 && step.is_multiple_of(n);
         while self.step < self.cfg.steps {
             let stats = self.train_step()?;
+            log.tick(&stats);
             if self.cfg.log_every > 0 && (stats.step % self.cfg.log_every == 0 || stats.step == 1) {
-                let rate = (stats.step - first) as f64 / started.elapsed().as_secs_f64();
-                tracing::info!(
-                    step = stats.step,
-                    td = stats.td_loss,
-                    ntp = stats.ntp_loss,
-                    lr = stats.lr,
-                    grad_norm = stats.grad_norm,
-                    steps_per_s = rate,
-                    "train"
-                );
+                log.record(&stats)?;
             }
             history.push(stats);
-            let at_push = self.cfg.push_every > 0 && self.step.is_multiple_of(self.cfg.push_every);
-            if at_push || self.step == self.cfg.steps {
+            let (at_push, last) = (every(self.cfg.push_every, self.step), self.step == self.cfg.steps);
+            if at_push || last || every(self.cfg.save_every, self.step) {
                 let (version, dir) = self.save_checkpoint()?;
                 tracing::info!(%version, dir = %dir.display(), "saved checkpoint");
-                if let Some(target) = push_target.clone() {
+                if let (Some(target), true) = (push_target.clone(), at_push || last) {
                     let (token, options) = (admin_token.clone(), push_options.clone());
                     let previous = last_push.take();
+                    let pushing = pushing.clone();
+                    pushing.lock().unwrap_or_else(|e| e.into_inner()).insert(dir.clone());
                     last_push = Some(runtime.spawn(async move {
                         if let Some(p) = previous {
                             if let Ok(Err(e)) = p.await {
                                 tracing::warn!("an earlier push failed, training goes on: {e:#}");
                             }
                         }
-                        let receipt = crate::push::push_checkpoint(&target, &token, &dir, &version, &options)
-                            .await
-                            .with_context(|| format!("pushing {version} to {target}"))?;
+                        let pushed = crate::push::push_checkpoint(&target, &token, &dir, &version, &options).await;
+                        pushing.lock().unwrap_or_else(|e| e.into_inner()).remove(&dir);
+                        let receipt = pushed.with_context(|| format!("pushing {version} to {target}"))?;
                         tracing::info!(version = %receipt.version, activated = receipt.activated, "pushed checkpoint");
                         Ok(())
                     }));
                 }
+                self.prune_checkpoints(&pushing.lock().unwrap_or_else(|e| e.into_inner()))?;
             }
         }
+        log.finish(&self.cfg.out)?;
         let secs = started.elapsed().as_secs_f64();
         tracing::info!(
             steps = self.step - first,
