@@ -47,6 +47,14 @@ fn main() -> anyhow::Result<()> {
             seeq::train::synthetic::write_synthetic_dataset(&out, &spec)?;
             tracing::info!(dir = %out.display(), episodes, fps, "wrote a synthetic LeRobot v2.1 dataset");
         }
+        Command::Eval(args) => {
+            let report = seeq::cli::eval::run(&args)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                seeq::cli::eval::print(&report);
+            }
+        }
         Command::Checkpoints { command } => {
             tokio::runtime::Runtime::new()?.block_on(seeq::cli::checkpoints::run(command))?;
         }

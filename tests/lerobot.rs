@@ -375,14 +375,61 @@ fn seeq_train(name: &str, out: &Path, action: Option<&str>, path: Option<&Path>)
     cmd.output().expect("seeq runs")
 }
 
+/// `seeq eval --json` of `checkpoint` on episodes `episodes` of fixture `name`, writing into `out`.
+fn seeq_eval(name: &str, checkpoint: &Path, episodes: &str, out: &Path) -> Output {
+    let variant = expected()["variants"][name].clone();
+    Command::new(env!("CARGO_BIN_EXE_seeq"))
+        .arg("eval")
+        .arg("--checkpoint")
+        .arg(checkpoint)
+        .arg("--dataset")
+        .arg(fixtures().join(name))
+        .args(["--episodes", episodes, "--json", "--stride", "5"])
+        .arg("--out")
+        .arg(out)
+        .args(["--cameras", &camera_flag(&variant)])
+        .args(["--state-column", &mapping(&variant, "state")])
+        .args(["--action-column", &mapping(&variant, "action")])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("seeq runs")
+}
+
+/// Train then evaluate on every variant (v3.0 and v2.1, image and video cameras): the evaluation covers every
+/// fifth annotated frame of the held-out episode, decodes each one, and writes its summary, frames and plots.
 #[test]
-fn seeq_train_runs_on_v3_av1_and_v21_h264_video() {
+fn seeq_train_then_seeq_eval_on_v3_and_v21_with_image_and_video_cameras() {
     let dir = tempfile::tempdir().unwrap();
-    for name in ["v30_video_av1", "v21_video_h264"] {
+    for name in ["v30_video_av1", "v30_image", "v21_video_h264", "v21_image"] {
         let out = dir.path().join(name);
         let run = seeq_train(name, &out, None, None);
         assert!(run.status.success(), "{name}: {}", String::from_utf8_lossy(&run.stderr));
-        assert!(out.join("checkpoints/step-000002").is_dir(), "{name}: no checkpoint written");
+        let checkpoint = out.join("checkpoints/last");
+        assert!(checkpoint.join("model.safetensors").is_file(), "{name}: no checkpoint written");
+
+        let eval_out = dir.path().join(format!("{name}-eval"));
+        let eval = seeq_eval(name, &checkpoint, "2", &eval_out);
+        assert!(eval.status.success(), "{name}: {}", String::from_utf8_lossy(&eval.stderr));
+        let report: Value = serde_json::from_slice(&eval.stdout).unwrap();
+        let episode = &expected()["variants"][name]["episodes"][2];
+        let length = episode["length"].as_u64().unwrap().div_ceil(5);
+        assert_eq!(report["episodes"], serde_json::json!([2]), "{name}");
+        assert_eq!(report["frames"].as_u64(), Some(length), "{name}: every fifth frame (all are annotated)");
+        assert!(report["td_mse"].as_f64().unwrap().is_finite() && report["q_finite"] == true, "{name}: {report}");
+        assert_eq!(report["subtask"]["frames"].as_u64(), Some(length), "{name}: every frame decoded");
+        let exact = report["subtask"]["exact_match"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&exact), "{name}: {report}");
+        assert!(report["candidates"].is_null(), "{name}: the fixtures have no cached candidates");
+        assert_eq!(
+            serde_json::from_str::<Value>(&std::fs::read_to_string(eval_out.join("eval.json")).unwrap()).unwrap(),
+            report
+        );
+        let frames = std::fs::read_to_string(eval_out.join("frames.jsonl")).unwrap();
+        assert_eq!(frames.lines().count() as u64, length, "{name}");
+        for plot in ["episode_000002.png", "q_vs_return.png"] {
+            let png = std::fs::read(eval_out.join("plots").join(plot)).unwrap();
+            assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}: {plot}");
+        }
     }
 }
 

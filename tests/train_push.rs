@@ -53,7 +53,8 @@ async fn training_pushes_new_versions_while_a_robot_scores_without_a_single_fail
         })
     };
 
-    let cfg = TrainConfig { push_every: 2, activate: true, ..train_config(dir.path(), "run", &server, &token) };
+    let cfg = TrainConfig { push_every: 2, ..train_config(dir.path(), "run", &server, &token) };
+    let cfg = TrainConfig { activate: true, ..permissive_gate(cfg) };
     std::thread::spawn(move || Trainer::new(cfg).unwrap().run().unwrap()).join().expect("training finishes");
 
     let mut client = server.client().await;
@@ -138,22 +139,63 @@ async fn push_server(tls: bool) -> PushServer {
     PushServer { server, token, dir }
 }
 
+/// A gate every finite evaluation passes: what is measured here is the push, not the critic.
+fn permissive_gate(cfg: TrainConfig) -> TrainConfig {
+    TrainConfig { gate_max_td_error: 1e9, gate_min_return_correlation: -1.0, ..cfg }
+}
+
+/// The served version of `s` and the versions it lists as stored but not serving.
+async fn served_and_staged(s: &PushServer) -> (String, Vec<String>) {
+    let mut client = s.server.client().await;
+    let served = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner().model_version;
+    let admin_token = std::fs::read_to_string(&s.token).unwrap();
+    let target = format!("127.0.0.1:{}", s.server.grpc_port);
+    let mut admin = seeq::push::AdminClient::connect(&target, admin_token.trim(), &Default::default()).await.unwrap();
+    let listed = admin.list().await.unwrap();
+    assert_eq!(listed.active_version, served);
+    let staged = listed.checkpoints.into_iter().filter(|c| c.stored && !c.active).map(|c| c.version).collect();
+    (served, staged)
+}
+
+/// With `activate`, a checkpoint whose held-out evaluation misses a gate is only staged, and its evaluation is
+/// kept beside it; one that meets every gate is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_activate_only_a_checkpoint_that_passes_its_evaluation_gate_is_served() {
+    let s = push_server(false).await;
+    let strict = TrainConfig {
+        activate: true,
+        gate_max_td_error: 0.0,
+        ..train_config(s.dir.path(), "strict", &s.server, &s.token)
+    };
+    train(strict).expect("a push that misses its gate still succeeds, staged");
+    let (served, staged) = served_and_staged(&s).await;
+    assert_eq!(served, "checkpoint", "a checkpoint that missed its gate is not served");
+    assert!(staged.iter().any(|v| v.starts_with("strict-")), "{staged:?}");
+    let eval: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(s.dir.path().join("strict/checkpoints/step-000004/eval.json")).unwrap(),
+    )
+    .unwrap();
+    let failures = eval["gate_failures"].as_array().unwrap();
+    assert!(failures.iter().any(|f| f.as_str().unwrap().contains("gate_max_td_error 0")), "{eval}");
+    assert_eq!(eval["report"]["episodes"], serde_json::json!([1]), "the last episode is held out");
+    assert!(s.dir.path().join("strict/checkpoints/step-000004/eval/episode_000001.png").is_file());
+
+    let lenient =
+        TrainConfig { activate: true, ..permissive_gate(train_config(s.dir.path(), "lenient", &s.server, &s.token)) };
+    train(lenient).expect("the run and its push succeed");
+    let (served, _) = served_and_staged(&s).await;
+    assert!(served.starts_with("lenient-") && served.ends_with("-step-000004"), "{served}");
+}
+
 /// Without `activate`, a push stages: the version is stored and listed, and the fleet keeps its critic.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_push_without_activate_stages_the_checkpoint_and_the_served_version_stays() {
     let s = push_server(false).await;
     train(train_config(s.dir.path(), "staged", &s.server, &s.token)).expect("the run and its push succeed");
-    let mut client = s.server.client().await;
-    let info = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner();
-    assert_eq!(info.model_version, "checkpoint", "a staged push does not change what is served");
-    let admin_token = std::fs::read_to_string(&s.token).unwrap();
-    let target = format!("127.0.0.1:{}", s.server.grpc_port);
-    let mut admin = seeq::push::AdminClient::connect(&target, admin_token.trim(), &Default::default()).await.unwrap();
-    let listed = admin.list().await.unwrap();
-    assert_eq!(listed.active_version, "checkpoint");
-    let staged: Vec<_> = listed.checkpoints.iter().filter(|c| c.version.starts_with("staged-")).collect();
-    assert_eq!(staged.len(), 1, "{:?}", listed.checkpoints);
-    assert!(staged[0].stored && !staged[0].active && staged[0].version.ends_with("-step-000004"));
+    let (served, staged) = served_and_staged(&s).await;
+    assert_eq!(served, "checkpoint", "a staged push does not change what is served");
+    assert_eq!(staged.len(), 1, "{staged:?}");
+    assert!(staged[0].starts_with("staged-") && staged[0].ends_with("-step-000004"));
 }
 
 /// Two runs whose `out` directories share a name push versions that do not collide.

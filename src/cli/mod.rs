@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod checkpoints;
+pub mod eval;
 pub mod score;
 
 use std::path::PathBuf;
@@ -88,6 +89,9 @@ pub enum Command {
         #[arg(long, default_value_t = 8)]
         candidates: usize,
     },
+    /// Evaluate a checkpoint on episodes of a LeRobot dataset: TD error, Q against the Monte-Carlo return,
+    /// subtask decoding, the demonstration against cached candidates; eval.json and value-curve plots.
+    Eval(eval::EvalArgs),
     /// List, activate or roll back the checkpoint versions of a running server (its admin service).
     Checkpoints {
         #[command(subcommand)]

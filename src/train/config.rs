@@ -89,6 +89,15 @@ layered_config! { TrainArgs => TrainConfig {
     /// stage them (listed by `seeq checkpoints list`, activated by hand with `seeq checkpoints activate`).
     #[arg(num_args = 0..=1, default_missing_value = "true")]
     activate: bool = false, "SEEQ_TRAIN_ACTIVATE";
+    /// With `activate`: a pushed checkpoint is served only if its evaluation on the held-out episodes has a
+    /// TD error (mean squared) at most this...
+    gate_max_td_error: f64 = 0.05, "SEEQ_TRAIN_GATE_MAX_TD_ERROR";
+    /// ...a correlation of Q with the discounted Monte-Carlo return at least this...
+    gate_min_return_correlation: f64 = 0.5, "SEEQ_TRAIN_GATE_MIN_RETURN_CORRELATION";
+    /// ...and a subtask exact-match rate at least this (0: subtasks are not decoded for the gate).
+    gate_min_subtask_exact_match: f64 = 0.0, "SEEQ_TRAIN_GATE_MIN_SUBTASK_EXACT_MATCH";
+    /// Evaluate every this many frames of the held-out episodes.
+    eval_stride: usize = 1, "SEEQ_TRAIN_EVAL_STRIDE";
     /// fail: exit non-zero when the final push fails (after its retries); warn: log it and exit 0.
     /// Intermediate pushes that fail are logged and never stop training.
     push_failure: PushFailure = PushFailure::Fail, "SEEQ_TRAIN_PUSH_FAILURE";
@@ -108,6 +117,9 @@ layered_config! { TrainArgs => TrainConfig {
     /// Camera mapping `critic_camera=dataset_feature,...` (image or video features; video is decoded with
     /// ffmpeg); unset = features named observation.images.<camera>.
     cameras: String, "SEEQ_TRAIN_CAMERAS";
+    /// Held-out episodes (`episode_index` values: `3,7`, `8..10`), left out of training and evaluated before every
+    /// push with `activate`; unset with `activate`: the last tenth of the episodes (at least one).
+    eval_episodes: String, "SEEQ_TRAIN_EVAL_EPISODES";
     /// Server to push checkpoints to (host:port, or https://host:port for TLS); unset = no pushes.
     push: String, "SEEQ_TRAIN_PUSH";
     /// File holding the server's admin token.

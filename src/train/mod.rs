@@ -4,6 +4,7 @@
 pub mod chunks;
 pub mod config;
 pub mod dataset;
+pub mod eval;
 pub mod objective;
 pub mod optim;
 pub mod run_log;

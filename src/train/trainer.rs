@@ -70,6 +70,17 @@ pub struct Trainer {
     run: String,
     /// What this run trains from, recorded in every checkpoint it writes.
     lineage: TrainedFrom,
+    /// Episodes (indices into the dataset's list) left out of training for the evaluation gate.
+    holdout: Vec<usize>,
+}
+
+/// The held-out split when none is configured: the last tenth of the episodes, at least one.
+fn default_holdout(episodes: usize) -> anyhow::Result<Vec<usize>> {
+    if episodes < 2 {
+        bail!("`activate` evaluates each checkpoint on held-out episodes, and the dataset has only {episodes}");
+    }
+    let n = (episodes / 10).max(1);
+    Ok((episodes - n..episodes).collect())
 }
 
 /// The resolved training config written beside each checkpoint.
@@ -181,10 +192,19 @@ impl Trainer {
                 dataset.action_dim
             );
         }
+        let holdout = match (&cfg.eval_episodes, cfg.activate) {
+            (Some(spec), _) => super::eval::select_episodes(&dataset, spec)?,
+            (None, true) => default_holdout(dataset.episodes.len())?,
+            (None, false) => Vec::new(),
+        };
+        if holdout.len() == dataset.episodes.len() {
+            bail!("eval_episodes holds out every episode of the dataset: none is left to train on");
+        }
         let samples: Vec<Sample> = dataset
             .episodes
             .iter()
             .enumerate()
+            .filter(|(e, _)| !holdout.contains(e))
             .flat_map(|(e, ep)| {
                 (0..ep.len())
                     .filter(move |&f| spec.scope == Scope::Task || ep.subtask[f].is_some())
@@ -263,11 +283,13 @@ impl Trainer {
             device,
             run,
             lineage,
+            holdout,
         };
         trainer.try_resume()?;
         tracing::info!(
             samples = trainer.samples.len(),
             episodes = trainer.dataset.episodes.len(),
+            held_out = ?trainer.holdout.iter().map(|&e| trainer.dataset.episodes[e].index).collect::<Vec<_>>(),
             trainable = trainer.online_vars.len(),
             objective = ?trainer.cfg.objective,
             start_step = trainer.step,
@@ -317,7 +339,20 @@ impl Trainer {
         self.targets(&samples.iter().map(|&(episode, frame)| Sample { episode, frame }).collect::<Vec<_>>())
     }
 
-    fn input(&self, sample: Sample, actions: &[f32], n: usize, valid: usize) -> anyhow::Result<CriticInput> {
+    /// The DecodeSubtask input of frame `frame` of episode `episode`: its images and task, the subtask left for
+    /// the critic to decode.
+    pub fn decode_input(&self, episode: usize, frame: usize) -> anyhow::Result<CriticInput> {
+        self.prepare(Sample { episode, frame }, None, None)
+    }
+
+    /// A frame as the server would preprocess a robot's request of it, with `subtask` and `candidates`
+    /// (values, count, valid steps).
+    fn prepare(
+        &self,
+        sample: Sample,
+        subtask: Option<&str>,
+        candidates: Option<(&[f32], usize, usize)>,
+    ) -> anyhow::Result<CriticInput> {
         let ep = &self.dataset.episodes[sample.episode];
         let images = self.dataset.frame_images(sample.episode, sample.frame)?;
         let obs = RawObservation {
@@ -325,25 +360,46 @@ impl Trainer {
             embodiment: &self.embodiment,
             images: images.iter().map(|(c, image)| (c.as_str(), image.image_data())).collect(),
         };
-        let subtask = ep.subtask_text(&self.dataset.subtasks, sample.frame).unwrap_or("");
-        let raw = RawCandidates {
-            count: n,
+        let raw = candidates.map(|(values, count, valid)| RawCandidates {
+            count,
             steps: self.model_cfg.seeq.action_horizon,
             dims: ACTION_DIM,
-            values: actions,
+            values,
             valid_steps: Some(valid),
             normalized: false,
-        };
-        Ok(self.source.preprocessor.prepare(&obs, Some(subtask), Some(&raw))?)
+        });
+        Ok(self.source.preprocessor.prepare(&obs, subtask, raw.as_ref())?)
+    }
+
+    /// A frame with its annotated subtask and `n` candidate `actions` of `valid` steps.
+    fn input(&self, sample: Sample, actions: &[f32], n: usize, valid: usize) -> anyhow::Result<CriticInput> {
+        let subtask = self.dataset.episodes[sample.episode].subtask_text(&self.dataset.subtasks, sample.frame);
+        self.prepare(sample, Some(subtask.unwrap_or("")), Some((actions, n, valid)))
+    }
+
+    /// The objective trained (and evaluated) against.
+    pub fn objective(&self) -> &ObjectiveSpec {
+        &self.spec
+    }
+
+    /// How seconds map to discounts and chunk windows.
+    pub fn clock(&self) -> &Clock {
+        &self.clock
+    }
+
+    /// Where the return of frame `frame` of episode `episode` ends: the first frame past its subtask (or past
+    /// the episode, for task-scoped objectives).
+    pub fn return_boundary(&self, episode: usize, frame: usize) -> usize {
+        let ep = &self.dataset.episodes[episode];
+        match self.spec.scope {
+            Scope::Subtask => subtask_end(&ep.subtask, frame),
+            Scope::Task => ep.len(),
+        }
     }
 
     fn transition(&self, sample: Sample) -> Transition {
-        let ep = &self.dataset.episodes[sample.episode];
-        let boundary = match self.spec.scope {
-            Scope::Subtask => subtask_end(&ep.subtask, sample.frame),
-            Scope::Task => ep.len(),
-        };
-        transition(&self.spec, &self.clock, ep.fps, sample.frame, boundary)
+        let boundary = self.return_boundary(sample.episode, sample.frame);
+        transition(&self.spec, &self.clock, self.dataset.episodes[sample.episode].fps, sample.frame, boundary)
     }
 
     /// TD targets for a batch, with the target network.
@@ -512,6 +568,40 @@ impl Trainer {
         Ok((version, dir))
     }
 
+    /// Evaluates the checkpoint just saved (the target network) on the held-out episodes, writes the evaluation
+    /// beside it (`eval.json`, `eval/*.png`), and says whether it meets every gate (logging the ones it misses).
+    fn passes_gate(&self, version: &str, dir: &Path) -> anyhow::Result<bool> {
+        let gate = super::eval::Gate {
+            max_td_mse: self.cfg.gate_max_td_error,
+            min_return_correlation: self.cfg.gate_min_return_correlation,
+            min_subtask_exact_match: self.cfg.gate_min_subtask_exact_match,
+        };
+        let options = super::eval::EvalOptions {
+            episodes: self.holdout.clone(),
+            stride: self.cfg.eval_stride,
+            decode: gate.min_subtask_exact_match > 0.0,
+        };
+        let evaluation = super::eval::evaluate(self, &options)?;
+        let failures = gate.failures(&evaluation.report);
+        let record = serde_json::json!({ "version": version, "report": evaluation.report, "gate_failures": failures });
+        crate::durable::write_file(&dir.join("eval.json"), serde_json::to_string_pretty(&record)?.as_bytes())?;
+        evaluation.write_plots(&dir.join("eval"))?;
+        let report = &evaluation.report;
+        if failures.is_empty() {
+            tracing::info!(
+                version,
+                td_mse = report.td_mse,
+                q_return_correlation = report.q_return_correlation,
+                "the held-out evaluation meets every gate: the push activates it"
+            );
+        } else {
+            tracing::warn!(version, failed = %failures.join("; "),
+                "the held-out evaluation misses a gate: the push only stages it (`seeq checkpoints activate` serves \
+                 it by hand)");
+        }
+        Ok(failures.is_empty())
+    }
+
     /// Deletes the oldest `out/checkpoints/step-*` beyond the newest `keep` (0: keep all), except those in
     /// `busy` (a push still reading them).
     fn prune_checkpoints(&self, busy: &std::collections::HashSet<PathBuf>) -> anyhow::Result<()> {
@@ -635,7 +725,10 @@ impl Trainer {
                 let (version, dir) = self.save_checkpoint()?;
                 tracing::info!(%version, dir = %dir.display(), "saved checkpoint");
                 if let (Some(target), true) = (push_target.clone(), at_push || last) {
-                    let (token, options) = (admin_token.clone(), push_options.clone());
+                    let serve_it = self.cfg.activate && self.passes_gate(&version, &dir)?;
+                    let options =
+                        Arc::new(crate::push::PushOptions { stage_only: !serve_it, ..(*push_options).clone() });
+                    let token = admin_token.clone();
                     let previous = last_push.take();
                     let pushing = pushing.clone();
                     pushing.lock().unwrap_or_else(|e| e.into_inner()).insert(dir.clone());
@@ -680,11 +773,7 @@ impl Trainer {
     }
 
     fn push_options(&self) -> anyhow::Result<crate::push::PushOptions> {
-        let options = crate::push::PushOptions::with_tls_files(
-            self.cfg.push_ca_file.as_deref(),
-            self.cfg.push_tls_name.as_deref(),
-        )
-        .context("push_ca_file")?;
-        Ok(crate::push::PushOptions { stage_only: !self.cfg.activate, ..options })
+        crate::push::PushOptions::with_tls_files(self.cfg.push_ca_file.as_deref(), self.cfg.push_tls_name.as_deref())
+            .context("push_ca_file")
     }
 }

@@ -760,14 +760,19 @@ def test_proxy_block(doc, demo_server):
 
 def test_train_block(doc):
     with run_sh(doc, block("train")) as ran:
-        # the server started with `&` is still up: the pushes landed and the last one serves
+        # the server started with `&` is still up: the pushes landed, staged; the demo critic still serves
         info = model_info(doc, ran.ports["grpc"])
-    # versions are <run>-step-NNNNNN, <run> = `out`'s name and a random suffix (src/train/trainer.rs)
-    m = re.fullmatch(r"(demo-[0-9a-f]{8})-step-000020", info["model_version"])
-    assert m, (info, ran.output[-4000:])
+    assert info["model_version"].startswith("demo-") and "-step-" not in info["model_version"], info
+    # versions are <run>-step-NNNNNN, <run> = `out`'s name and a random suffix (src/train/trainer.rs); the list
+    # shows both as staged
+    staged = re.findall(r"^(demo-[0-9a-f]{8}-step-0000[12]0)\s+staged\b", ran.output, re.M)
+    assert len(staged) == 2 and staged[0][:13] == staged[1][:13], ran.output[-4000:]
     runs = doc.view / "runs" / "demo" / "checkpoints"
-    assert sorted(p.name for p in runs.iterdir()) == ["step-000010", "step-000020"], ran.output[-4000:]
+    assert sorted(p.name for p in runs.iterdir()) == ["last", "step-000010", "step-000020"], ran.output[-4000:]
     assert "pushed checkpoint" in ran.output, ran.output[-4000:]
+    report = json.loads((doc.view / "runs" / "demo-eval" / "eval.json").read_text())
+    assert report["episodes"] == [3] and report["frames"] > 0, report
+    assert (doc.view / "runs" / "demo-eval" / "plots" / "episode_000003.png").is_file()
     RAN.add("train")
 
 
