@@ -1,6 +1,6 @@
 //! What one `score` costs on this machine: the prefix pass, the decode and the batched suffix, for the demo
-//! model and a medium PaliGemma-shaped model with random weights, alone and with 8 robots in a batch.
-//! Prints medians; run with `cargo bench --bench model [-- demo|medium|seeq3b ...]`.
+//! model and the small (165M) PaliGemma-shaped model with random weights, alone and with 8 robots in a batch.
+//! Prints medians; run with `cargo bench --bench model [-- demo|small|medium|seeq3b ...]`.
 
 use std::time::{Duration, Instant};
 
@@ -47,15 +47,17 @@ fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> Critic
 }
 
 fn main() {
+    seeq::allocator::tune();
     // `cargo bench` passes --bench; `cargo test --all-targets` runs this binary without it: then it is a
     // one-shot smoke run of the demo model, so the benchmark code is exercised without costing CI time.
     let smoke = !std::env::args().any(|a| a == "--bench");
     let presets: Vec<Preset> = match std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect::<Vec<_>>() {
         _ if smoke => vec![Preset::Demo],
-        names if names.is_empty() => vec![Preset::Demo, Preset::Medium],
-        names => {
-            names.iter().map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|medium|seeq3b")).collect()
-        }
+        names if names.is_empty() => vec![Preset::Demo, Preset::Small],
+        names => names
+            .iter()
+            .map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|small|medium|seeq3b"))
+            .collect(),
     };
     println!(
         "{:<8} {:>8} {:>9} {:>14} {:>14} {:>16}",

@@ -29,6 +29,9 @@ WORKDIR /src
 #    [[bench]] target must exist for cargo to read the manifest, so it gets a stub too.
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto ./proto
+# The workspace's other members (the Rust client, a dependency, and the CPU kernels): small, and built as they are.
+COPY clients/rust ./clients/rust
+COPY crates ./crates
 RUN mkdir -p src benches \
  && echo 'fn main() {}' > src/main.rs \
  && : > src/lib.rs \

@@ -30,19 +30,31 @@ pub const DEMO_SEED: u64 = 0x5EE9;
 pub const DEMO_EMBODIMENT: &str = "bimanual_eef";
 pub const CAMERA_NAMES: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"];
 
-/// Model sizes with PaliGemma's structure. `Demo` is what `serve` runs by default; `Medium` and
-/// `Seeq3b` exist for benchmarks (random weights, never in CI: 3B takes ~12 GB in f32).
+/// Model sizes with PaliGemma's structure. `Demo` is what `serve` runs by default; `Small` (165M, most of it
+/// the 257152-token vocabulary), `Medium` and `Seeq3b` exist for benchmarks (random weights, never in CI: 3B
+/// takes ~12 GB in f32).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
     Demo,
+    Small,
     Medium,
     Seeq3b,
 }
 
 impl Preset {
-    pub fn config(self, vocab_size: usize) -> CheckpointConfig {
+    /// PaliGemma's text vocabulary. The benchmark presets have it in full (its LM head is what each decode step
+    /// pays for, the tokenizer's ids being a subset); the demo keeps just its tokenizer's.
+    pub const PALIGEMMA_VOCAB: usize = 257_152;
+
+    /// The preset's config, for a tokenizer of `tokenizer_vocab` tokens.
+    pub fn config(self, tokenizer_vocab: usize) -> CheckpointConfig {
+        let vocab_size = match self {
+            Preset::Demo => tokenizer_vocab,
+            _ => Self::PALIGEMMA_VOCAB.max(tokenizer_vocab),
+        };
         let (vision, text) = match self {
             Preset::Demo => (vision(64, 128, 2, 4), text(128, 256, 2, 4, 32, vocab_size)),
+            Preset::Small => (vision(384, 1536, 6, 6), text(512, 2048, 6, 8, 64, vocab_size)),
             Preset::Medium => (vision(384, 1536, 6, 6), text(1024, 4096, 8, 8, 128, vocab_size)),
             Preset::Seeq3b => (vision(1152, 4304, 27, 16), text(2048, 16384, 18, 8, 256, vocab_size)),
         };
@@ -84,6 +96,7 @@ fn vision(hidden: usize, mlp: usize, layers: usize, heads: usize) -> VisionConfi
         patch_size: 14,
         layer_norm_eps: 1e-6,
         hidden_act: Some("gelu_pytorch_tanh".into()),
+        vision_use_head: false,
     }
 }
 
@@ -246,5 +259,28 @@ mod tests {
             assert!(cfg.seeq.demo, "{preset:?}: random weights must say so (demo = true)");
             assert!(cfg.seeq.trained.is_none(), "{preset:?}");
         }
+    }
+
+    #[test]
+    fn benchmark_presets_have_the_sizes_they_are_quoted_at() {
+        let millions =
+            |p: Preset| crate::model::manifest::parameter_count(&p.config(demo_tokenizer_vocab())) / 1_000_000;
+        // Issue 9's checkpoints: 165M (SigLIP 384 x 6, Gemma 512 x 6, the full vocabulary) and 2.92B.
+        assert_eq!(millions(Preset::Small), 165);
+        assert_eq!(millions(Preset::Seeq3b), 2923);
+        assert!(millions(Preset::Demo) < 2, "the demo stays tiny: {}M", millions(Preset::Demo));
+    }
+
+    #[test]
+    fn written_configs_are_ones_transformers_loads() {
+        // transformers 5 refuses `"image_token_index": null`, and builds SigLIP's pooling head (then finds no
+        // weights for it) unless vision_use_head is false: benches/peer/bench.py loads these checkpoints in it.
+        let json = serde_json::to_value(Preset::Small.config(demo_tokenizer_vocab())).unwrap();
+        assert!(json.get("image_token_index").is_none(), "{json}");
+        assert_eq!(json["vision_config"]["vision_use_head"], false);
+    }
+
+    fn demo_tokenizer_vocab() -> usize {
+        demo_tokenizer().unwrap().get_vocab_size(true)
     }
 }

@@ -10,9 +10,11 @@
 //! - [`train`]: the training worker (beside `server`, never importing it).
 //! - [`cli`]: the `seeq` subcommands.
 //!
-//! Leaf utilities any layer may use: [`durable`] (atomic, fsynced writes), [`error`], [`config`] (layered
-//! config), [`proto`] (generated gRPC code), [`demo`] (the built-in demo checkpoint), [`plot`] (PNG charts).
+//! Leaf utilities any layer may use: [`allocator`] (malloc settings for `main`), [`durable`] (atomic, fsynced
+//! writes), [`error`], [`config`] (layered config), [`proto`] (generated gRPC code), [`demo`] (the built-in demo
+//! checkpoint), [`plot`] (PNG charts).
 
+pub mod allocator;
 pub mod cli;
 pub mod config;
 pub mod demo;

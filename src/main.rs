@@ -2,6 +2,7 @@ use clap::Parser;
 use seeq::cli::{Cli, Command};
 
 fn main() -> anyhow::Result<()> {
+    seeq::allocator::tune();
     let cli = Cli::parse();
     cli.log_format.init();
     // Fault injection in test builds (`--features failpoints`, FAILPOINTS env var); nothing otherwise.

@@ -4,7 +4,7 @@
 mod common;
 
 use common::{max_abs_diff, Fixture};
-use seeq::model::CriticInput;
+use seeq::model::{Critic, CriticInput, PassBatching};
 
 const ATOL: f32 = 1e-5;
 
@@ -31,21 +31,36 @@ fn shared_prefix_scoring_equals_independent_full_passes() {
     assert!(checked >= 10);
 }
 
+/// The critic with each [`PassBatching`]: the device's default and the other one, so that the GPU's all-batched
+/// passes are checked on the CPU too.
+fn each_pass_batching(fx: &Fixture) -> Vec<Critic> {
+    [PassBatching::All, PassBatching::DecodeOnly]
+        .into_iter()
+        .map(|mode| {
+            let mut critic = fx.critic.network.clone();
+            critic.set_pass_batching(mode);
+            critic
+        })
+        .collect()
+}
+
 #[test]
 fn batching_robots_together_changes_no_result() {
     let fx = Fixture::load();
-    let critic = &fx.critic.network;
     let inputs = inputs(&fx);
-    let alone: Vec<_> = inputs.iter().map(|i| critic.run(std::slice::from_ref(i)).unwrap().remove(0)).collect();
-    // Reversed, with duplicates, mixing decode and given-subtask rows of different lengths.
-    let mut order: Vec<usize> = (0..inputs.len()).rev().collect();
-    order.extend(0..inputs.len());
-    let batch: Vec<CriticInput> = order.iter().map(|&i| inputs[i].clone()).collect();
-    let together = critic.run(&batch).unwrap();
-    for (out, &i) in together.iter().zip(&order) {
-        assert_eq!(out.subtask_ids, alone[i].subtask_ids, "row from case {i}");
-        let diff = max_abs_diff(out.q_values.as_ref().unwrap(), alone[i].q_values.as_ref().unwrap());
-        assert!(diff <= ATOL, "case {i}: batched vs alone differ by {diff:.2e}");
+    for critic in each_pass_batching(&fx) {
+        let mode = critic.pass_batching();
+        let alone: Vec<_> = inputs.iter().map(|i| critic.run(std::slice::from_ref(i)).unwrap().remove(0)).collect();
+        // Reversed, with duplicates, mixing decode and given-subtask rows of different lengths.
+        let mut order: Vec<usize> = (0..inputs.len()).rev().collect();
+        order.extend(0..inputs.len());
+        let batch: Vec<CriticInput> = order.iter().map(|&i| inputs[i].clone()).collect();
+        let together = critic.run(&batch).unwrap();
+        for (out, &i) in together.iter().zip(&order) {
+            assert_eq!(out.subtask_ids, alone[i].subtask_ids, "{mode:?}: row from case {i}");
+            let diff = max_abs_diff(out.q_values.as_ref().unwrap(), alone[i].q_values.as_ref().unwrap());
+            assert!(diff <= ATOL, "{mode:?}: case {i}: batched vs alone differ by {diff:.2e}");
+        }
     }
 }
 
@@ -70,20 +85,21 @@ fn decode_then_score_equals_score_with_the_decoded_subtask_given() {
 #[test]
 fn decode_only_rows_batch_with_scoring_rows() {
     let fx = Fixture::load();
-    let critic = &fx.critic.network;
     let all = inputs(&fx);
     let decode_only: Vec<CriticInput> =
         all.iter().filter(|i| i.subtask_ids.is_none()).map(|i| CriticInput { candidates: None, ..i.clone() }).collect();
     let mut batch = decode_only.clone();
     batch.extend(all.iter().cloned());
-    let out = critic.run(&batch).unwrap();
-    let alone = critic.run(&all).unwrap();
-    for (d, full) in out.iter().zip(alone.iter().filter(|o| o.subtask_decoded)) {
-        assert!(d.q_values.is_none() && d.subtask_decoded);
-        assert_eq!(d.subtask_ids, full.subtask_ids);
-    }
-    for (o, a) in out[decode_only.len()..].iter().zip(&alone) {
-        assert!(max_abs_diff(o.q_values.as_ref().unwrap(), a.q_values.as_ref().unwrap()) <= ATOL);
+    for critic in each_pass_batching(&fx) {
+        let out = critic.run(&batch).unwrap();
+        let alone = critic.run(&all).unwrap();
+        for (d, full) in out.iter().zip(alone.iter().filter(|o| o.subtask_decoded)) {
+            assert!(d.q_values.is_none() && d.subtask_decoded);
+            assert_eq!(d.subtask_ids, full.subtask_ids);
+        }
+        for (o, a) in out[decode_only.len()..].iter().zip(&alone) {
+            assert!(max_abs_diff(o.q_values.as_ref().unwrap(), a.q_values.as_ref().unwrap()) <= ATOL);
+        }
     }
 }
 

@@ -22,7 +22,8 @@ fn image_features_match_transformers() {
         let input = fx.input(name, case, case.subtask.as_deref());
         let present: Vec<Tensor> = input.images.iter().flatten().cloned().collect();
         assert_eq!(present.len(), case.cameras.len());
-        let features = fx.critic.network.image_features(&Tensor::stack(&present, 0).unwrap()).unwrap();
+        let pixels = Tensor::stack(&present, 0).unwrap().to_device(fx.critic.network.device()).unwrap();
+        let features = fx.critic.network.image_features(&pixels).unwrap();
         let features = features.reshape(((), fx.critic.config.hidden_size())).unwrap();
         assert_close(&format!("{name} image features"), &features, fx.tensor(&format!("{name}.image_features")), RTOL);
     }

@@ -92,6 +92,11 @@ async fn every_rpc_works_and_is_counted_in_the_metrics() {
     ] {
         assert!(server.metric(metric, &[]) > 0.0, "{metric} missing or zero");
     }
+    // DecodeSubtask ran prefix + decode, ScoreCandidates all three passes.
+    for pass in ["prefix", "decode", "suffix"] {
+        let label = format!("pass=\"{pass}\"");
+        assert!(server.metric("seeq_pass_duration_seconds_count", &[&label]) > 0.0, "no {pass} pass recorded");
+    }
     assert!(server.metrics().contains("seeq_queue_depth"));
     assert_eq!(server.metric("seeq_model_info", &["version=\"checkpoint\""]), 1.0);
     assert!(server.metrics().contains("seeq_request_duration_seconds_bucket{rpc=\"ScoreCandidates\",le=\"0.001\"}"));

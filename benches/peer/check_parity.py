@@ -41,12 +41,23 @@ def normalize(actions, stats, clip):
     return np.clip(x, -clip, clip).astype(np.float32)
 
 
-def build_request(name, case, expected, ckpt):
-    """REQ.npz content for one fixture case, from its raw inputs."""
+def clean(text):
+    """The server's prompt cleaning (src/preprocess/prompt.rs, openpi's): trimmed, `_` and newlines as spaces."""
+    return text.strip().replace("_", " ").replace("\n", " ")
+
+
+def request_from_raw(ckpt, images, task, subtask, candidates, valid_steps, embodiment, normalized=False):
+    """REQ.npz content from what a client sends, preprocessed the way the server does it.
+
+    images: {camera: HxWx3 uint8} at the model's image size (the server's bilinear resize is the identity
+    then; a camera left out is missing); task / subtask: text (subtask None: decode it); candidates:
+    N x H x action_dim raw actions, quantile-normalized here with the checkpoint's norm_stats.json unless
+    `normalized`. Tokenization with the checkpoint's tokenizer.json: [BOS] + enc(task + " ") + enc(subtask)."""
     from tokenizers import Tokenizer
 
     with open(os.path.join(ckpt, "config.json")) as f:
-        seeq = json.load(f)["seeq"]
+        config = json.load(f)
+    seeq, size = config["seeq"], config["vision_config"]["image_size"]
     with open(os.path.join(ckpt, "norm_stats.json")) as f:
         norm_stats = json.load(f)
     tok = Tokenizer.from_file(os.path.join(ckpt, "tokenizer.json"))
@@ -55,29 +66,40 @@ def build_request(name, case, expected, ckpt):
     newline = enc("\n")
     assert len(newline) == 1, newline
 
-    cams = [c for c in seeq["camera_names"] if c in case["cameras"]]
-    pixels = np.stack([expected[f"{name}.image.{c}"].astype(np.float32).transpose(2, 0, 1) / 255 * 2 - 1
+    cams = [c for c in seeq["camera_names"] if c in images]
+    for c in cams:
+        if images[c].shape != (size, size, 3) or images[c].dtype != np.uint8:
+            raise ValueError(f"images[{c}]: {images[c].shape} {images[c].dtype}, want {size}x{size}x3 uint8 "
+                             "(no resize here)")
+    pixels = np.stack([images[c].astype(np.float32).transpose(2, 0, 1) / 255 * 2 - 1
                        for c in cams]).astype(np.float32)
-    task_ids = [bos] + enc(case["task"] + " ")
-    decode = case["subtask"] is None
-    text_ids = task_ids if decode else task_ids + enc(case["subtask"])
-    # The fixture's full text (task + subtask + "\n") must be what this tokenization gives.
-    full = expected[f"{name}.text_ids"].tolist()
-    sub = expected[f"{name}.decoded_ids"].tolist() if decode else []
-    assert full == text_ids + sub + newline, (name, full, text_ids)
-
-    cand = expected[f"{name}.candidates"]
-    actions = cand if case["normalized"] else normalize(cand, norm_stats[case["embodiment"]]["actions"],
-                                                          seeq["norm_clip"])
+    task_ids = [bos] + enc(clean(task) + " ")
+    decode = subtask is None
+    text_ids = task_ids if decode else task_ids + (enc(clean(subtask)) if clean(subtask) else [])
+    actions = candidates if normalized else normalize(candidates, norm_stats[embodiment]["actions"],
+                                                        seeq["norm_clip"])
     return {
         "pixels": pixels,
         "text_ids": np.asarray(text_ids, np.int64),
         "task_len": np.asarray(len(task_ids)),
         "newline_id": np.asarray(newline[0]),
-        "actions": actions,
-        "valid_steps": np.asarray(case["valid_steps"]),
+        "actions": np.asarray(actions, np.float32),
+        "valid_steps": np.asarray(valid_steps),
         "decode": np.asarray(int(decode)),
     }
+
+
+def build_request(name, case, expected, ckpt):
+    """REQ.npz content for one fixture case, from its raw inputs."""
+    images = {c: expected[f"{name}.image.{c}"] for c in case["cameras"]}
+    req = request_from_raw(ckpt, images, case["task"], case["subtask"], expected[f"{name}.candidates"],
+                           case["valid_steps"], case["embodiment"], case["normalized"])
+    # The fixture's full text (task + subtask + "\n") must be what this tokenization gives.
+    full = expected[f"{name}.text_ids"].tolist()
+    sub = expected[f"{name}.decoded_ids"].tolist() if case["subtask"] is None else []
+    text_ids = req["text_ids"].tolist()
+    assert full == text_ids + sub + [int(req["newline_id"])], (name, full, text_ids)
+    return req
 
 
 def hub_layout_copy(ckpt, out_dir):

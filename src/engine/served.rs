@@ -42,6 +42,16 @@ fn job_tokens(cfg: &CheckpointConfig, input: &CriticInput) -> usize {
     images + input.task_ids.len() + subtask + suffix
 }
 
+/// One sample per pass the batch ran: where a batch's compute goes (vision + prefix, decode steps, suffixes).
+fn record_passes(passes: &Passes) {
+    let passes = [("prefix", Some(passes.prefix)), ("decode", passes.decode), ("suffix", passes.suffix)];
+    for (name, interval) in passes {
+        if let Some(interval) = interval {
+            metrics::histogram!("seeq_pass_duration_seconds", "pass" => name).record(interval.duration().as_secs_f64());
+        }
+    }
+}
+
 impl Backend for ServedModel {
     type Input = CriticInput;
     type Output = Answer;
@@ -57,6 +67,7 @@ impl Backend for ServedModel {
     fn run(&self, batch: &[CriticInput]) -> Result<Vec<Answer>, String> {
         self.injected_faults(batch)?;
         let (outputs, passes) = self.critic.network.run_timed(batch).map_err(|e| e.to_string())?;
+        record_passes(&passes);
         for out in &outputs {
             if let Some(q) = &out.q_values {
                 metrics::counter!("seeq_candidates_scored_total").increment(q.len() as u64);

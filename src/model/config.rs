@@ -17,7 +17,7 @@ pub struct CheckpointConfig {
     pub projection_dim: Option<usize>,
     /// Token id transformers uses as the image placeholder. Unused here (image features are spliced in by
     /// position) but kept so transformers can load the backbone from the same directory.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_token_index: Option<u32>,
     pub seeq: SeeqConfig,
 }
@@ -127,6 +127,10 @@ pub struct VisionConfig {
     pub layer_norm_eps: f64,
     #[serde(default = "default_activation")]
     pub hidden_act: Option<String>,
+    /// SigLIP's pooling head, which PaliGemma's tower does not have; written (false) because transformers
+    /// otherwise builds one and then finds no weights for it.
+    #[serde(default)]
+    pub vision_use_head: bool,
 }
 
 impl VisionConfig {

@@ -81,6 +81,29 @@ pub struct Passes {
     pub suffix: Option<Interval>,
 }
 
+/// Which passes of a batch run its rows together (the results are the same either way, to float tolerance).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PassBatching {
+    /// Every pass: one wide pass uses a GPU far better than several narrow ones.
+    All,
+    /// Only the decode steps, which read every weight for a single token per row, so that rows share that read.
+    /// The prefix and suffix passes, each already hundreds of tokens wide and compute-bound, run one row at a
+    /// time: on a CPU a batch of them costs more than its rows apart (measured: README, "Performance"), their
+    /// score and activation buffers growing with the batch past the caches and the allocator's reuse.
+    DecodeOnly,
+}
+
+impl PassBatching {
+    /// DecodeOnly on the CPU, All elsewhere.
+    pub fn for_device(device: &Device) -> Self {
+        if device.is_cpu() {
+            PassBatching::DecodeOnly
+        } else {
+            PassBatching::All
+        }
+    }
+}
+
 /// The state after the prefix pass: the KV cache of every row and, for rows whose subtask is still to be
 /// decoded, the hidden state that predicts its first token.
 pub struct Prefix {
@@ -101,6 +124,53 @@ pub struct Prefix {
 }
 
 impl Prefix {
+    /// The prefixes of several batches as one, rows in order: hidden states padded to the longest, caches to the
+    /// most columns (the padding invalid, so each row reads only its own).
+    fn concat(parts: Vec<Prefix>) -> Result<Self> {
+        if parts.len() == 1 {
+            return Ok(parts.into_iter().next().expect("one part"));
+        }
+        let longest = parts.iter().map(|p| p.hidden.dim(1)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
+        let hidden = parts
+            .iter()
+            .map(|p| p.hidden.pad_with_zeros(1, 0, longest - p.hidden.dim(1)?))
+            .collect::<Result<Vec<_>>>()?;
+        let cache = KvCache::concat_rows(&parts.iter().map(|p| &p.cache).collect::<Vec<_>>())?;
+        let mut out = Prefix {
+            cache,
+            hidden: Tensor::cat(&hidden, 0)?,
+            lens: Vec::new(),
+            text_starts: Vec::new(),
+            task_lens: Vec::new(),
+            subtasks: Vec::new(),
+            subtask_columns: Vec::new(),
+            decoded: Vec::new(),
+        };
+        for p in parts {
+            out.lens.extend(p.lens);
+            out.text_starts.extend(p.text_starts);
+            out.task_lens.extend(p.task_lens);
+            out.subtasks.extend(p.subtasks);
+            out.subtask_columns.extend(p.subtask_columns);
+            out.decoded.extend(p.decoded);
+        }
+        Ok(out)
+    }
+
+    /// Row `row` alone (its cache copied out).
+    fn row(&self, row: usize) -> Result<Self> {
+        Ok(Prefix {
+            cache: self.cache.select_rows(&[row])?,
+            hidden: self.hidden.narrow(0, row, 1)?,
+            lens: vec![self.lens[row]],
+            text_starts: vec![self.text_starts[row]],
+            task_lens: vec![self.task_lens[row]],
+            subtasks: vec![self.subtasks[row].clone()],
+            subtask_columns: vec![self.subtask_columns[row].clone()],
+            decoded: vec![self.decoded[row]],
+        })
+    }
+
     /// Final-normed hidden states of row `row`'s prefix tokens [len, hidden], as computed by the prefix
     /// pass (images of present cameras, then the text).
     pub fn hidden_states(&self, row: usize) -> Result<Tensor> {
@@ -128,6 +198,7 @@ pub struct Critic {
     cfg: CheckpointConfig,
     device: Device,
     dtype: DType,
+    pass_batching: PassBatching,
 }
 
 /// Where the PaliGemma tensors live inside a checkpoint (hub layout or transformers 5 layout).
@@ -185,7 +256,9 @@ impl Critic {
             value_token: hv.get(hidden, "value_token")?,
             q_head: candle_nn::linear(hidden, 1, hv.pp("q_head"))?,
         };
-        Ok(Self { vision, gemma, heads, tokens, cfg: cfg.clone(), device: vb.device().clone(), dtype: vb.dtype() })
+        let device = vb.device().clone();
+        let pass_batching = PassBatching::for_device(&device);
+        Ok(Self { vision, gemma, heads, tokens, cfg: cfg.clone(), device, dtype: vb.dtype(), pass_batching })
     }
 
     pub fn config(&self) -> &CheckpointConfig {
@@ -200,6 +273,15 @@ impl Critic {
         self.dtype
     }
 
+    pub fn pass_batching(&self) -> PassBatching {
+        self.pass_batching
+    }
+
+    /// Overrides [`PassBatching::for_device`] (tests check that both give the same results).
+    pub fn set_pass_batching(&mut self, pass_batching: PassBatching) {
+        self.pass_batching = pass_batching;
+    }
+
     pub fn special_tokens(&self) -> SpecialTokens {
         self.tokens
     }
@@ -209,8 +291,8 @@ impl Critic {
         self.vision.forward(&pixels.to_dtype(self.dtype)?)
     }
 
-    /// Decodes (where needed) and scores a batch of observations: one prefix pass, batched decode steps,
-    /// one suffix pass.
+    /// Decodes (where needed) and scores a batch of observations: the prefix pass, batched decode steps, the
+    /// suffix pass (the prefix and suffix passes over all rows at once or row by row: [`PassBatching`]).
     pub fn run(&self, batch: &[CriticInput]) -> Result<Vec<CriticOutput>> {
         Ok(self.run_timed(batch)?.0)
     }
@@ -219,7 +301,12 @@ impl Critic {
     /// times are the passes' and not the launches').
     pub fn run_timed(&self, batch: &[CriticInput]) -> Result<(Vec<CriticOutput>, Passes)> {
         let start = Instant::now();
-        let mut prefix = self.prefill(batch)?;
+        let mut prefix = match self.pass_batching {
+            PassBatching::All => self.prefill(batch)?,
+            PassBatching::DecodeOnly => {
+                Prefix::concat(batch.iter().map(|row| self.prefill(std::slice::from_ref(row))).collect::<Result<_>>()?)?
+            }
+        };
         self.device.synchronize()?;
         let prefix_pass = Interval { start, end: Instant::now() };
         let decoding = prefix.subtasks.iter().any(Option::is_none);
@@ -227,7 +314,15 @@ impl Critic {
         let decode_pass = decoding.then(|| Interval { start: prefix_pass.end, end: Instant::now() });
         let candidates: Vec<Option<&Candidates>> = batch.iter().map(|b| b.candidates.as_ref()).collect();
         let suffix_start = Instant::now();
-        let q = self.score(&prefix, &candidates)?;
+        let q = match self.pass_batching {
+            PassBatching::All => self.score(&prefix, &candidates)?,
+            PassBatching::DecodeOnly => (0..batch.len())
+                .map(|r| match candidates[r] {
+                    Some(c) => Ok(self.score(&prefix.row(r)?, &[Some(c)])?.remove(0)),
+                    None => Ok(None),
+                })
+                .collect::<Result<_>>()?,
+        };
         let suffix_pass =
             candidates.iter().any(Option::is_some).then(|| Interval { start: suffix_start, end: Instant::now() });
         let outputs = q

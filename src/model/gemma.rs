@@ -54,8 +54,8 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let gate = self.gate_proj.forward(x)?.gelu()?;
-        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+        let gated = ops::gelu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
+        self.down_proj.forward(&gated)
     }
 }
 
@@ -162,6 +162,27 @@ impl KvCache {
             .map(|l| Ok(LayerKv { k: l.k.index_select(&idx, 0)?, v: l.v.index_select(&idx, 0)? }))
             .collect::<Result<_>>()?;
         Ok(Self { layers, valid: rows.iter().map(|&r| self.valid[r].clone()).collect() })
+    }
+
+    /// The rows of several caches as one, in order; a cache with fewer columns is padded with invalid ones.
+    pub fn concat_rows(parts: &[&KvCache]) -> Result<Self> {
+        let columns = parts.iter().map(|c| c.columns()).max().unwrap_or(0);
+        let layers = parts.first().map_or(0, |c| c.layers.len());
+        let pad = |t: &Tensor, c: &KvCache| t.pad_with_zeros(2, 0, columns - c.columns());
+        let layers = (0..layers)
+            .map(|i| {
+                let k = parts.iter().map(|c| pad(&c.layers[i].k, c)).collect::<Result<Vec<_>>>()?;
+                let v = parts.iter().map(|c| pad(&c.layers[i].v, c)).collect::<Result<Vec<_>>>()?;
+                Ok(LayerKv { k: Tensor::cat(&k, 0)?, v: Tensor::cat(&v, 0)? })
+            })
+            .collect::<Result<_>>()?;
+        let valid = parts
+            .iter()
+            .flat_map(|c| {
+                c.valid.iter().map(|v| v.iter().copied().chain(std::iter::repeat(false)).take(columns).collect())
+            })
+            .collect();
+        Ok(Self { layers, valid })
     }
 
     /// Puts back `sub`, a [`KvCache::select_rows`] of `rows` that has since grown by some columns; the other

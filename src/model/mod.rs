@@ -13,5 +13,6 @@ pub mod siglip;
 pub use checkpoint::CheckpointFiles;
 pub use config::{CheckpointConfig, SeeqConfig, TextConfig, VisionConfig};
 pub use critic::{
-    best_index, Candidates, Critic, CriticInput, CriticOutput, Interval, Passes, Prefix, SpecialTokens, TensorPrefixes,
+    best_index, Candidates, Critic, CriticInput, CriticOutput, Interval, PassBatching, Passes, Prefix, SpecialTokens,
+    TensorPrefixes,
 };

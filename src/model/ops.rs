@@ -2,33 +2,60 @@
 
 use candle_core::{DType, Result, Tensor, D};
 
+use seeq_kernels as kernels;
+
 /// Scaled dot-product attention with grouped key/value heads.
 ///
 /// `q` is [b, heads, t, d]; `k` and `v` are [b, kv_heads, l, d] with `heads` a multiple of `kv_heads`
 /// (query head h reads kv head h / (heads / kv_heads), as transformers' `repeat_kv` does). Grouping the
 /// query heads of one kv head into the row dimension avoids materialising repeated keys, which matters for
 /// Gemma-2B's single kv head. `mask` is additive, [b, heads, t, l] or broadcastable to it (a full-size
-/// contiguous mask is the fast path). The softmax runs in f32.
+/// contiguous mask is the fast path). The softmax runs in f32, on the CPU fused with the scale and the mask.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let (b, heads, t, d) = q.dims4()?;
     let (_, kv_heads, l, _) = k.dims4()?;
     let group = heads / kv_heads;
     let q = q.contiguous()?.reshape((b, kv_heads, group * t, d))?;
-    let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?.reshape((b, heads, t, l))?;
-    let scores = scores.to_dtype(DType::F32)?;
-    let scores = match mask {
-        Some(m) if m.dims() == scores.dims() => (scores + m)?,
-        Some(m) => scores.broadcast_add(m)?,
-        None => scores,
-    };
-    let probs = if tracked(&[&scores]) {
-        candle_nn::ops::softmax(&scores, D::Minus1)?
+    let scores = q.matmul(&k.contiguous()?.t()?)?.reshape((b, heads, t, l))?.to_dtype(DType::F32)?;
+    let probs = if cpu_inference(&[&scores]) {
+        let softmax = kernels::ScaledSoftmax { scale: scale as f32 };
+        match mask {
+            Some(m) if m.dims() == scores.dims() => scores.apply_op2_no_bwd(&m.contiguous()?, &softmax)?,
+            Some(m) => scores.apply_op2_no_bwd(&m.broadcast_as(scores.shape())?.contiguous()?, &softmax)?,
+            None => scores.apply_op1_no_bwd(&softmax)?,
+        }
     } else {
-        candle_nn::ops::softmax_last_dim(&scores)?
+        let scores = (scores * scale)?;
+        let scores = match mask {
+            Some(m) if m.dims() == scores.dims() => (scores + m)?,
+            Some(m) => scores.broadcast_add(m)?,
+            None => scores,
+        };
+        if tracked(&[&scores]) {
+            candle_nn::ops::softmax(&scores, D::Minus1)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&scores)?
+        }
     };
     let probs = probs.to_dtype(v.dtype())?;
     let probs = probs.reshape((b, kv_heads, group * t, l))?;
     probs.matmul(&v.contiguous()?)?.reshape((b, heads, t, d))
+}
+
+/// transformers' `gelu_pytorch_tanh`.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if cpu_inference(&[x]) {
+        return x.contiguous()?.apply_op1_no_bwd(&kernels::Gelu);
+    }
+    x.gelu()
+}
+
+/// GeGLU's gelu(gate) * up.
+pub fn gelu_mul(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if cpu_inference(&[gate, up]) {
+        return gate.contiguous()?.apply_op2_no_bwd(&up.contiguous()?, &kernels::GeluMul);
+    }
+    gate.gelu()? * up
 }
 
 /// RoPE cos/sin tables [b, t, head_dim / 2] for explicit per-token positions [b, t] (f32).
@@ -47,6 +74,11 @@ pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64, dtype: DType
 // keeps the fused kernels.
 fn tracked(tensors: &[&Tensor]) -> bool {
     tensors.iter().any(|t| t.track_op())
+}
+
+/// Inference on the CPU, where the project's own kernels (`seeq_kernels`) run; they have no backward pass.
+fn cpu_inference(tensors: &[&Tensor]) -> bool {
+    !tracked(tensors) && tensors.iter().all(|t| t.device().is_cpu())
 }
 
 /// Applies rotate-half RoPE (transformers' and openpi's convention) to [b, heads, t, head_dim], with

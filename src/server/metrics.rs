@@ -3,7 +3,8 @@
 //!
 //! - `seeq_requests_total{rpc, outcome, reason, code}`, `seeq_request_duration_seconds{rpc}` and
 //!   `seeq_requests_in_flight{rpc}` (here), `seeq_preprocess_duration_seconds` (critic service);
-//! - `seeq_queue_duration_seconds{kind}`, `seeq_inference_duration_seconds`, `seeq_batch_size_requests`,
+//! - `seeq_queue_duration_seconds{kind}`, `seeq_inference_duration_seconds`,
+//!   `seeq_pass_duration_seconds{pass}` (prefix, decode, suffix: one sample per batch), `seeq_batch_size_requests`,
 //!   `seeq_batch_size_candidates`, `seeq_queue_depth`, `seeq_candidates_scored_total`,
 //!   `seeq_subtask_tokens_decoded_total`, `seeq_jobs_dropped_total{reason}`, `seeq_batch_fallbacks_total`
 //!   (engine);

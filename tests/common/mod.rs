@@ -37,9 +37,17 @@ pub struct Fixture {
     pub expected: HashMap<String, Tensor>,
 }
 
+/// Where the fixture critic runs: `SEEQ_TEST_DEVICE` (cpu, cuda, cuda:N; tools/gpu-check.sh sets cuda), else
+/// the CPU.
+pub fn test_device() -> Device {
+    let spec = std::env::var("SEEQ_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let spec: seeq::load::DeviceSpec = spec.parse().unwrap_or_else(|e| panic!("SEEQ_TEST_DEVICE={spec:?}: {e}"));
+    spec.open().expect("SEEQ_TEST_DEVICE opens")
+}
+
 impl Fixture {
     pub fn load() -> Self {
-        let critic = LoadedCritic::load(fixture_checkpoint().to_str(), &Device::Cpu, Precision::F32)
+        let critic = LoadedCritic::load(fixture_checkpoint().to_str(), &test_device(), Precision::F32)
             .expect("fixture checkpoint loads");
         let text = std::fs::read_to_string(fixture_dir().join("cases.json")).unwrap();
         let cases: std::collections::BTreeMap<String, Case> = serde_json::from_str(&text).unwrap();
@@ -95,6 +103,8 @@ impl Fixture {
 /// max |got - want| / max |want|: the error relative to the tensor's scale.
 pub fn relative_error(got: &Tensor, want: &Tensor) -> f32 {
     assert_eq!(got.dims(), want.dims(), "shape mismatch");
+    // Computed on the device the critic ran on (SEEQ_TEST_DEVICE); compared on the CPU, in f32.
+    let got = &got.to_device(&Device::Cpu).unwrap().to_dtype(candle_core::DType::F32).unwrap();
     let diff = (got - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
     let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
     diff / scale.max(1e-12)
