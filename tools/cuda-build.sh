@@ -7,7 +7,9 @@
 #      for). The binary loads the real libcuda.so.1 by that name on a GPU machine; the stub never ships;
 #   3. `cargo check --release --features cuda --all-targets`: every CUDA path of the tests and benches
 #      type-checked too (after the build, so the kernels are not compiled twice).
-# Kernels are built for one compute capability (CUDA_COMPUTE_CAP, default 90 = H100) to keep CI short.
+# Kernels are built for one compute capability (CUDA_COMPUTE_CAP, default 90 = H100) to keep CI short. The build
+# goes to its own target directory (target/cuda), so that it never replaces the CPU binary in target/release
+# (which `cargo run --release` would otherwise find up to date and run, needing a GPU driver).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -46,9 +48,10 @@ echo "== libcuda stub: $(wc -l < "$LINK/cuda_stub.c") driver API symbols"
 cc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$LINK/libcuda.so" "$LINK/cuda_stub.c"
 
 export RUSTFLAGS="${RUSTFLAGS:-} -L native=$LINK"
+export CARGO_TARGET_DIR="$PWD/target/cuda"
 echo "== cargo build --release --features cuda (compute capability $CUDA_COMPUTE_CAP)"
 cargo build --locked --release --features cuda --bin seeq
-readelf -d target/release/seeq | grep -E 'NEEDED.*(libcuda|libcublas|libcudart|libcurand|libnvrtc)'
+readelf -d "$CARGO_TARGET_DIR/release/seeq" | grep -E 'NEEDED.*(libcuda|libcublas|libcudart|libcurand|libnvrtc)'
 echo "== cargo check --release --features cuda --all-targets"
 cargo check --locked --release --features cuda --all-targets
 echo "cuda-build: ok"

@@ -127,9 +127,6 @@ impl Prefix {
     /// The prefixes of several batches as one, rows in order: hidden states padded to the longest, caches to the
     /// most columns (the padding invalid, so each row reads only its own).
     fn concat(parts: Vec<Prefix>) -> Result<Self> {
-        if parts.len() == 1 {
-            return Ok(parts.into_iter().next().expect("one part"));
-        }
         let longest = parts.iter().map(|p| p.hidden.dim(1)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
         let hidden = parts
             .iter()
@@ -301,11 +298,12 @@ impl Critic {
     /// times are the passes' and not the launches').
     pub fn run_timed(&self, batch: &[CriticInput]) -> Result<(Vec<CriticOutput>, Passes)> {
         let start = Instant::now();
-        let mut prefix = match self.pass_batching {
-            PassBatching::All => self.prefill(batch)?,
-            PassBatching::DecodeOnly => {
-                Prefix::concat(batch.iter().map(|row| self.prefill(std::slice::from_ref(row))).collect::<Result<_>>()?)?
-            }
+        // One row is its own batch either way (and needs no copy of its cache).
+        let row_by_row = self.pass_batching == PassBatching::DecodeOnly && batch.len() > 1;
+        let mut prefix = if row_by_row {
+            Prefix::concat(batch.iter().map(|row| self.prefill(std::slice::from_ref(row))).collect::<Result<_>>()?)?
+        } else {
+            self.prefill(batch)?
         };
         self.device.synchronize()?;
         let prefix_pass = Interval { start, end: Instant::now() };
@@ -314,14 +312,15 @@ impl Critic {
         let decode_pass = decoding.then(|| Interval { start: prefix_pass.end, end: Instant::now() });
         let candidates: Vec<Option<&Candidates>> = batch.iter().map(|b| b.candidates.as_ref()).collect();
         let suffix_start = Instant::now();
-        let q = match self.pass_batching {
-            PassBatching::All => self.score(&prefix, &candidates)?,
-            PassBatching::DecodeOnly => (0..batch.len())
+        let q = if row_by_row {
+            (0..batch.len())
                 .map(|r| match candidates[r] {
                     Some(c) => Ok(self.score(&prefix.row(r)?, &[Some(c)])?.remove(0)),
                     None => Ok(None),
                 })
-                .collect::<Result<_>>()?,
+                .collect::<Result<_>>()?
+        } else {
+            self.score(&prefix, &candidates)?
         };
         let suffix_pass =
             candidates.iter().any(Option::is_some).then(|| Interval { start: suffix_start, end: Instant::now() });
