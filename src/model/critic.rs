@@ -126,45 +126,39 @@ pub struct Prefix {
 impl Prefix {
     /// The prefixes of several batches as one, rows in order: hidden states padded to the longest, caches to the
     /// most columns (the padding invalid, so each row reads only its own).
-    fn concat(parts: Vec<Prefix>) -> Result<Self> {
+    fn concat(parts: &[&Prefix]) -> Result<Self> {
         let longest = parts.iter().map(|p| p.hidden.dim(1)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
         let hidden = parts
             .iter()
             .map(|p| p.hidden.pad_with_zeros(1, 0, longest - p.hidden.dim(1)?))
             .collect::<Result<Vec<_>>>()?;
-        let cache = KvCache::concat_rows(&parts.iter().map(|p| &p.cache).collect::<Vec<_>>())?;
-        let mut out = Prefix {
-            cache,
-            hidden: Tensor::cat(&hidden, 0)?,
-            lens: Vec::new(),
-            text_starts: Vec::new(),
-            task_lens: Vec::new(),
-            subtasks: Vec::new(),
-            subtask_columns: Vec::new(),
-            decoded: Vec::new(),
-        };
-        for p in parts {
-            out.lens.extend(p.lens);
-            out.text_starts.extend(p.text_starts);
-            out.task_lens.extend(p.task_lens);
-            out.subtasks.extend(p.subtasks);
-            out.subtask_columns.extend(p.subtask_columns);
-            out.decoded.extend(p.decoded);
+        fn joined<T: Clone>(parts: &[&Prefix], field: impl Fn(&Prefix) -> &[T]) -> Vec<T> {
+            parts.iter().flat_map(|p| field(p).iter().cloned()).collect()
         }
-        Ok(out)
+        Ok(Prefix {
+            cache: KvCache::concat_rows(&parts.iter().map(|p| &p.cache).collect::<Vec<_>>())?,
+            hidden: Tensor::cat(&hidden, 0)?,
+            lens: joined(parts, |p| &p.lens),
+            text_starts: joined(parts, |p| &p.text_starts),
+            task_lens: joined(parts, |p| &p.task_lens),
+            subtasks: joined(parts, |p| &p.subtasks),
+            subtask_columns: joined(parts, |p| &p.subtask_columns),
+            decoded: joined(parts, |p| &p.decoded),
+        })
     }
 
-    /// Row `row` alone (its cache copied out).
-    fn row(&self, row: usize) -> Result<Self> {
+    /// Rows `range` alone (their cache copied out).
+    fn rows(&self, range: std::ops::Range<usize>) -> Result<Self> {
+        let rows: Vec<usize> = range.clone().collect();
         Ok(Prefix {
-            cache: self.cache.select_rows(&[row])?,
-            hidden: self.hidden.narrow(0, row, 1)?,
-            lens: vec![self.lens[row]],
-            text_starts: vec![self.text_starts[row]],
-            task_lens: vec![self.task_lens[row]],
-            subtasks: vec![self.subtasks[row].clone()],
-            subtask_columns: vec![self.subtask_columns[row].clone()],
-            decoded: vec![self.decoded[row]],
+            cache: self.cache.select_rows(&rows)?,
+            hidden: self.hidden.narrow(0, range.start, range.len())?,
+            lens: self.lens[range.clone()].to_vec(),
+            text_starts: self.text_starts[range.clone()].to_vec(),
+            task_lens: self.task_lens[range.clone()].to_vec(),
+            subtasks: self.subtasks[range.clone()].to_vec(),
+            subtask_columns: self.subtask_columns[range.clone()].to_vec(),
+            decoded: self.decoded[range].to_vec(),
         })
     }
 
@@ -298,38 +292,38 @@ impl Critic {
     /// times are the passes' and not the launches').
     pub fn run_timed(&self, batch: &[CriticInput]) -> Result<(Vec<CriticOutput>, Passes)> {
         let start = Instant::now();
-        // One row is its own batch either way (and needs no copy of its cache).
+        // The batch's prefixes: one over all rows, or one per row ([`PassBatching`]; one row is its own batch
+        // either way). Decoding then runs over the rows of all of them at once, scoring over each.
         let row_by_row = self.pass_batching == PassBatching::DecodeOnly && batch.len() > 1;
-        let mut prefix = if row_by_row {
-            Prefix::concat(batch.iter().map(|row| self.prefill(std::slice::from_ref(row))).collect::<Result<_>>()?)?
+        let mut prefixes = if row_by_row {
+            batch.iter().map(|row| self.prefill(std::slice::from_ref(row))).collect::<Result<Vec<_>>>()?
         } else {
-            self.prefill(batch)?
+            vec![self.prefill(batch)?]
         };
         self.device.synchronize()?;
         let prefix_pass = Interval { start, end: Instant::now() };
-        let decoding = prefix.subtasks.iter().any(Option::is_none);
-        self.decode(&mut prefix)?;
+        let decoding = prefixes.iter().any(|p| p.subtasks.iter().any(Option::is_none));
+        self.decode_together(&mut prefixes)?;
         let decode_pass = decoding.then(|| Interval { start: prefix_pass.end, end: Instant::now() });
         let candidates: Vec<Option<&Candidates>> = batch.iter().map(|b| b.candidates.as_ref()).collect();
         let suffix_start = Instant::now();
-        let q = if row_by_row {
-            (0..batch.len())
-                .map(|r| match candidates[r] {
-                    Some(c) => Ok(self.score(&prefix.row(r)?, &[Some(c)])?.remove(0)),
-                    None => Ok(None),
-                })
-                .collect::<Result<_>>()?
-        } else {
-            self.score(&prefix, &candidates)?
-        };
+        let mut q = Vec::with_capacity(batch.len());
+        let mut first_row = 0;
+        for prefix in &prefixes {
+            let rows = prefix.subtasks.len();
+            q.extend(self.score(prefix, &candidates[first_row..first_row + rows])?);
+            first_row += rows;
+        }
         let suffix_pass =
             candidates.iter().any(Option::is_some).then(|| Interval { start: suffix_start, end: Instant::now() });
+        let subtasks: Vec<&Option<Vec<u32>>> = prefixes.iter().flat_map(|p| &p.subtasks).collect();
+        let decoded: Vec<bool> = prefixes.iter().flat_map(|p| p.decoded.iter().copied()).collect();
         let outputs = q
             .into_iter()
             .enumerate()
             .map(|(row, q_values)| CriticOutput {
-                subtask_ids: prefix.subtasks[row].clone().unwrap_or_default(),
-                subtask_decoded: prefix.decoded[row],
+                subtask_ids: subtasks[row].clone().unwrap_or_default(),
+                subtask_decoded: decoded[row],
                 q_values,
             })
             .collect();
@@ -399,6 +393,28 @@ impl Critic {
             subtask_columns,
             decoded: vec![false; batch.len()],
         })
+    }
+
+    /// [`Critic::decode`] over the rows of several prefixes at once: the prefixes holding rows to decode are joined
+    /// for it (their caches copied into one) and split again after; the others are not touched.
+    fn decode_together(&self, prefixes: &mut [Prefix]) -> Result<()> {
+        let pending: Vec<usize> =
+            (0..prefixes.len()).filter(|&i| prefixes[i].subtasks.iter().any(Option::is_none)).collect();
+        if let [only] = pending[..] {
+            return self.decode(&mut prefixes[only]);
+        }
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let mut joined = Prefix::concat(&pending.iter().map(|&i| &prefixes[i]).collect::<Vec<_>>())?;
+        self.decode(&mut joined)?;
+        let mut first_row = 0;
+        for &i in &pending {
+            let rows = prefixes[i].subtasks.len();
+            prefixes[i] = joined.rows(first_row..first_row + rows)?;
+            first_row += rows;
+        }
+        Ok(())
     }
 
     /// Greedy decoding of every row that has no subtask yet, those rows stepping together (rows that have

@@ -20,7 +20,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
     let probs = if cpu_inference(&[&scores]) {
         let softmax = kernels::ScaledSoftmax { scale: scale as f32 };
         match mask {
-            Some(m) if m.dims() == scores.dims() => scores.apply_op2_no_bwd(&m.contiguous()?, &softmax)?,
+            // A full-size contiguous mask is used as it is (broadcast_as and contiguous are then no-ops).
             Some(m) => scores.apply_op2_no_bwd(&m.broadcast_as(scores.shape())?.contiguous()?, &softmax)?,
             None => scores.apply_op1_no_bwd(&softmax)?,
         }
