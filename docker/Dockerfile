@@ -42,6 +42,8 @@ RUN mkdir -p src benches \
 # 2. The crate itself. COPY keeps the files' modification times from the build context, which can be older
 #    than the stub build above, so touch the crate roots to make cargo rebuild the crate; then make sure the
 #    binary is the real one, not the stub (the stub prints nothing for --version).
+# The files the binary embeds (src/plot.rs's font, src/demo.rs's built-in sim critic).
+COPY assets ./assets
 COPY src ./src
 COPY benches ./benches
 RUN touch src/main.rs src/lib.rs \

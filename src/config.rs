@@ -178,8 +178,12 @@ layered_config! { ServeArgs => ServeConfig {
     /// Readiness goes NOT_SERVING when the backend has run one batch for longer than this many seconds (it
     /// comes back when the batch ends); 0 = no stall check. A dead backend thread is always detected.
     watchdog_stall_s: u64 = 60, "SEEQ_WATCHDOG_STALL_S";
+    /// The built-in critic served when no checkpoint is given: `demo` (random weights with SeeQ-3B's input
+    /// shapes, what clients of the real model can be tested against) or `sim` (the trained critic of `seeq sim`'s
+    /// task: 32x32 cameras, 10-step chunks).
+    builtin: crate::demo::Builtin = crate::demo::Builtin::Demo, "SEEQ_BUILTIN";
 } optional {
-    /// Checkpoint directory or hub repo id; unset = the built-in demo model.
+    /// Checkpoint directory or hub repo id; unset = the built-in critic (`builtin`).
     checkpoint: String, "SEEQ_CHECKPOINT";
     /// File of robot bearer tokens, one per line ('#' comments). Unset (and no SEEQ_ROBOT_TOKENS): no auth.
     robot_tokens_file: PathBuf, "SEEQ_ROBOT_TOKENS_FILE";

@@ -1,7 +1,11 @@
-//! The built-in demo checkpoint: a tiny PaliGemma-shaped critic with deterministic random weights, a
-//! Gemma-style tokenizer and norm stats, written in the real checkpoint format. It has the real input
-//! shapes (three 224x224 cameras, 60x14 action chunks) so every serving path runs on it, but it is
-//! **not** SeeQ-3B and its scores are meaningless.
+//! The built-in checkpoints.
+//!
+//! - `demo`: a tiny PaliGemma-shaped critic with deterministic random weights, a Gemma-style tokenizer and
+//!   norm stats, written in the real checkpoint format. It has the real input shapes (three 224x224 cameras,
+//!   60x14 action chunks) so every serving path runs on it, but it is **not** SeeQ-3B and its scores are
+//!   meaningless.
+//! - `sim`: the critic of `seeq sim`'s task, trained by the README's recipe and shipped in
+//!   `assets/critics/sim/` (embedded in the binary): its scores steer the sim's base policy.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -32,13 +36,15 @@ pub const CAMERA_NAMES: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wr
 
 /// Model sizes with PaliGemma's structure. `Demo` is what `serve` runs by default; `Small` (165M, most of it
 /// the 257152-token vocabulary), `Medium` and `Seeq3b` exist for benchmarks (random weights, never in CI: 3B
-/// takes ~12 GB in f32).
+/// takes ~12 GB in f32). `Sim` is the critic of `seeq sim`'s task (32x32 cameras in 8x8 patches, 10-step
+/// chunks, a word-level tokenizer of the task's words, 1.8M parameters), what `seeq train` starts from there.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
     Demo,
     Small,
     Medium,
     Seeq3b,
+    Sim,
 }
 
 impl Preset {
@@ -49,7 +55,7 @@ impl Preset {
     /// The preset's config, for a tokenizer of `tokenizer_vocab` tokens.
     pub fn config(self, tokenizer_vocab: usize) -> CheckpointConfig {
         let vocab_size = match self {
-            Preset::Demo => tokenizer_vocab,
+            Preset::Demo | Preset::Sim => tokenizer_vocab,
             _ => Self::PALIGEMMA_VOCAB.max(tokenizer_vocab),
         };
         let (vision, text) = match self {
@@ -57,6 +63,14 @@ impl Preset {
             Preset::Small => (vision(384, 1536, 6, 6), text(512, 2048, 6, 8, 64, vocab_size)),
             Preset::Medium => (vision(384, 1536, 6, 6), text(1024, 4096, 8, 8, 128, vocab_size)),
             Preset::Seeq3b => (vision(1152, 4304, 27, 16), text(2048, 16384, 18, 8, 256, vocab_size)),
+            Preset::Sim => {
+                let vision = VisionConfig { image_size: SIM_IMAGE_SIZE, patch_size: 8, ..vision(96, 384, 2, 4) };
+                (vision, text(160, 640, 4, 4, 40, vocab_size))
+            }
+        };
+        let (action_horizon, max_subtask_tokens, max_task_tokens) = match self {
+            Preset::Sim => (seeq_sim::TaskConfig::default().horizon, 12, 48),
+            _ => (60, 16, 128),
         };
         CheckpointConfig {
             model_type: "paligemma".into(),
@@ -67,12 +81,12 @@ impl Preset {
             vision_config: vision,
             seeq: SeeqConfig {
                 action_dim: 14,
-                action_horizon: 60,
+                action_horizon,
                 camera_names: CAMERA_NAMES.iter().map(|c| c.to_string()).collect(),
-                max_subtask_tokens: 16,
+                max_subtask_tokens,
                 chunk_seconds: 1.0,
                 norm_clip: 1.25,
-                max_task_tokens: 128,
+                max_task_tokens,
                 network: "target".into(),
                 subtask_conditioning: true,
                 // Every preset's weights are random: its scores mean nothing, whatever its size.
@@ -82,7 +96,27 @@ impl Preset {
             },
         }
     }
+
+    /// The tokenizer a checkpoint of this preset ships.
+    pub fn tokenizer(self) -> Result<Tokenizer> {
+        match self {
+            Preset::Sim => word_tokenizer(&seeq_sim::vocabulary(), &["put", "pick", "place"]),
+            _ => demo_tokenizer(),
+        }
+    }
+
+    /// The action quantiles a checkpoint of this preset ships.
+    pub fn norm_stats(self, action_dim: usize) -> NormStats {
+        match self {
+            // One chunk of the sim moves an arm at most max_linear_speed x 1 s = 0.25 m; its wrists barely turn.
+            Preset::Sim => eef_norm_stats(action_dim, [0.25, 0.1]),
+            _ => eef_norm_stats(action_dim, [0.05, 0.3]),
+        }
+    }
 }
+
+/// Side of the sim critic's camera images (the sim renders them at this size).
+pub const SIM_IMAGE_SIZE: usize = 32;
 
 fn vision(hidden: usize, mlp: usize, layers: usize, heads: usize) -> VisionConfig {
     VisionConfig {
@@ -121,14 +155,35 @@ fn text(hidden: usize, mlp: usize, layers: usize, heads: usize, head_dim: usize,
 /// A Gemma-style tokenizer (BPE with byte fallback, spaces as "▁", BOS=2, EOS=1, PAD=0, "\n" one token)
 /// over single characters: printable ASCII as tokens, everything else through byte fallback.
 pub fn demo_tokenizer() -> Result<Tokenizer> {
+    word_tokenizer(&[], &[])
+}
+
+/// The demo tokenizer plus one token per word of `words` after a space ("▁word"), and per word of
+/// `leading` at the very start of a text ("word"): BPE merges that grow each word a character at a time,
+/// the "▁" words ranked first so that a word after a space always becomes its "▁" token. Any other text
+/// still encodes, character by character.
+pub fn word_tokenizer(words: &[&str], leading: &[&str]) -> Result<Tokenizer> {
     let mut vocab: Vec<String> =
         ["<pad>", "<eos>", "<bos>", "<unk>", "\n", "▁"].iter().map(|s| s.to_string()).collect();
     vocab.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
     vocab.extend((33u8..=126).map(|c| (c as char).to_string()));
+    let mut merges: Vec<(String, String)> = Vec::new();
+    let spaced = words.iter().map(|w| format!("▁{w}"));
+    for word in spaced.chain(leading.iter().map(|w| w.to_string())) {
+        let chars: Vec<char> = word.chars().collect();
+        for k in 1..chars.len() {
+            let (left, right): (String, String) = (chars[..k].iter().collect(), chars[k].to_string());
+            let joined = format!("{left}{right}");
+            if !vocab.contains(&joined) {
+                vocab.push(joined);
+                merges.push((left, right));
+            }
+        }
+    }
     let ids: tokenizers::models::bpe::Vocab = vocab.iter().enumerate().map(|(i, t)| (t.clone(), i as u32)).collect();
     let err = |e: tokenizers::Error| Error::Tokenizer(e.to_string());
     let bpe = BPE::builder()
-        .vocab_and_merges(ids, vec![])
+        .vocab_and_merges(ids, merges)
         .unk_token("<unk>".into())
         .byte_fallback(true)
         .fuse_unk(true)
@@ -147,11 +202,12 @@ pub fn demo_tokenizer() -> Result<Tokenizer> {
     Ok(tokenizer)
 }
 
-/// Plausible bimanual EEF delta-action quantiles: positions in metres, rotations in radians, grippers 0..1.
-fn demo_norm_stats(action_dim: usize) -> NormStats {
+/// Bimanual EEF delta-action quantiles: positions within ±`spans[0]` metres, rotations within ±`spans[1]`
+/// radians, grippers 0..1.
+fn eef_norm_stats(action_dim: usize, spans: [f32; 2]) -> NormStats {
     let span = |d: usize| match d % 7 {
-        0..=2 => 0.05,
-        3..=5 => 0.3,
+        0..=2 => spans[0],
+        3..=5 => spans[1],
         _ => 1.0,
     };
     let q01 = (0..action_dim).map(|d| if d % 7 == 6 { 0.0 } else { -span(d) }).collect();
@@ -200,7 +256,7 @@ struct RandomCheckpoint {
 
 impl RandomCheckpoint {
     fn new(preset: Preset, seed: u64) -> Result<Self> {
-        let tokenizer = demo_tokenizer()?;
+        let tokenizer = preset.tokenizer()?;
         let config = preset.config(tokenizer.get_vocab_size(true));
         let tensors = expected_tensors(&config)
             .iter()
@@ -208,7 +264,7 @@ impl RandomCheckpoint {
             .collect::<Result<HashMap<String, Tensor>>>()?;
         let tokenizer_json = tokenizer.to_string(true).map_err(|e| Error::Tokenizer(e.to_string()))?;
         let norm_stats_json =
-            serde_json::to_vec_pretty(&demo_norm_stats(config.seeq.action_dim)).expect("norm stats serialize");
+            serde_json::to_vec_pretty(&preset.norm_stats(config.seeq.action_dim)).expect("norm stats serialize");
         Ok(Self { config, tensors, tokenizer_json, norm_stats_json })
     }
 
@@ -229,9 +285,69 @@ pub fn write_demo_checkpoint(out: &Path) -> Result<CheckpointConfig> {
 
 /// The checkpoint to load: `spec` (a directory or hub id), or the built-in demo when it is absent or empty.
 pub fn checkpoint_or_demo(spec: Option<&str>) -> Result<String> {
+    checkpoint_or_builtin(spec, Builtin::Demo)
+}
+
+/// The checkpoint to load: `spec` (a directory or hub id), or `builtin` when it is absent or empty.
+pub fn checkpoint_or_builtin(spec: Option<&str>, builtin: Builtin) -> Result<String> {
     match spec.filter(|s| !s.is_empty()) {
         Some(spec) => Ok(spec.to_string()),
-        None => Ok(builtin_demo_dir()?.display().to_string()),
+        None => Ok(builtin.dir()?.display().to_string()),
+    }
+}
+
+/// A checkpoint that ships with the binary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Builtin {
+    /// Random weights with SeeQ-3B's input shapes: every serving path, no meaning.
+    #[default]
+    Demo,
+    /// The trained critic of `seeq sim`'s task (32x32 cameras, 10-step chunks).
+    Sim,
+}
+
+/// The sim critic's files, as the README's recipe wrote them.
+const SIM_CRITIC: [(&str, &[u8]); 4] = [
+    (CONFIG_FILE, include_bytes!("../assets/critics/sim/config.json")),
+    (crate::model::checkpoint::WEIGHTS_FILE, include_bytes!("../assets/critics/sim/model.safetensors")),
+    (crate::model::checkpoint::TOKENIZER_FILE, include_bytes!("../assets/critics/sim/tokenizer.json")),
+    (crate::model::checkpoint::NORM_STATS_FILE, include_bytes!("../assets/critics/sim/norm_stats.json")),
+];
+
+impl Builtin {
+    /// The checkpoint directory, materialised once under the system temp directory so that it loads through
+    /// the same path as any other checkpoint. Concurrent starts agree on one complete copy.
+    pub fn dir(self) -> Result<std::path::PathBuf> {
+        match self {
+            Builtin::Demo => builtin_demo_dir(),
+            Builtin::Sim => {
+                let dir = std::env::temp_dir().join(format!("seeq-{}", self.version()));
+                if dir.join(CONFIG_FILE).is_file() {
+                    return Ok(dir);
+                }
+                crate::durable::create_dir(&dir, |staging| {
+                    SIM_CRITIC.iter().try_for_each(|(name, bytes)| std::fs::write(staging.join(name), bytes))?;
+                    Ok(())
+                })
+                .map_err(|e| Error::checkpoint(&dir, format!("writing the built-in sim critic: {e:#}")))?;
+                Ok(dir)
+            }
+        }
+    }
+
+    /// The version it is served under: `demo-<seed>`, `sim-<first 8 bytes of its files' SHA-256>`.
+    pub fn version(self) -> String {
+        match self {
+            Builtin::Demo => format!("demo-{DEMO_SEED:x}"),
+            Builtin::Sim => {
+                use sha2::Digest;
+                let mut hash = sha2::Sha256::new();
+                SIM_CRITIC.iter().for_each(|(_, bytes)| hash.update(bytes));
+                let digest = hash.finalize();
+                format!("sim-{}", digest[..8].iter().map(|b| format!("{b:02x}")).collect::<String>())
+            }
+        }
     }
 }
 
@@ -278,6 +394,54 @@ mod tests {
         let json = serde_json::to_value(Preset::Small.config(demo_tokenizer_vocab())).unwrap();
         assert!(json.get("image_token_index").is_none(), "{json}");
         assert_eq!(json["vision_config"]["vision_use_head"], false);
+    }
+
+    #[test]
+    fn the_sim_tokenizer_has_a_token_per_word_and_still_encodes_anything() {
+        let tokenizer = Preset::Sim.tokenizer().unwrap();
+        let encode = |s: &str| tokenizer.encode_fast(s, false).unwrap().get_ids().to_vec();
+        let subtask = "place the yellow block in the green tray";
+        assert_eq!(encode(subtask).len(), 8, "one token per word");
+        let task = "put the red block in the blue tray, then the green block in the red tray";
+        assert_eq!(encode(task).len(), 17, "{:?}", tokenizer.encode_fast(task, false).unwrap().get_tokens());
+        for text in [subtask, task, "fold the towel, then 3 more"] {
+            assert_eq!(tokenizer.decode(&encode(text), true).unwrap(), text);
+        }
+        assert_eq!(encode("\n").len(), 1);
+        // The demo tokenizer is this one without the words: the same ids for everything it has.
+        let demo = demo_tokenizer().unwrap();
+        assert_eq!(demo.encode_fast("pick", false).unwrap().get_ids().len(), 4);
+        assert!(tokenizer.get_vocab_size(true) > demo.get_vocab_size(true));
+        for (token, id) in demo.get_vocab(true) {
+            assert_eq!(tokenizer.token_to_id(&token), Some(id), "{token}");
+        }
+    }
+
+    #[test]
+    fn the_sim_preset_fits_the_sim_and_its_size_limit() {
+        let cfg = Preset::Sim.config(Preset::Sim.tokenizer().unwrap().get_vocab_size(true));
+        let task = seeq_sim::TaskConfig::default();
+        assert_eq!(cfg.vision_config.image_size, task.image_size);
+        assert_eq!(cfg.seeq.action_horizon, task.horizon);
+        assert_eq!(cfg.seeq.camera_names, seeq_sim::Camera::ALL.map(|c| c.name()));
+        // The longest subtask, in words, fits the decode budget.
+        assert!(cfg.seeq.max_subtask_tokens >= 8);
+        // Shipped in the repository: at most 20 MB of f32 weights.
+        let params = crate::model::manifest::parameter_count(&cfg);
+        assert!(params * 4 <= 20 << 20, "{params} parameters");
+    }
+
+    #[test]
+    fn the_built_in_sim_critic_is_the_sim_preset_trained() {
+        let dir = Builtin::Sim.dir().unwrap();
+        let cfg: CheckpointConfig = serde_json::from_slice(&std::fs::read(dir.join(CONFIG_FILE)).unwrap()).unwrap();
+        let preset = Preset::Sim.config(Preset::Sim.tokenizer().unwrap().get_vocab_size(true));
+        assert_eq!(cfg.text_config, preset.text_config);
+        assert_eq!(cfg.vision_config, preset.vision_config);
+        assert_eq!(cfg.seeq.action_horizon, preset.seeq.action_horizon);
+        assert!(!cfg.seeq.demo && cfg.seeq.trained.is_some(), "the shipped sim critic is a trained one");
+        assert_eq!(Builtin::Sim.dir().unwrap(), dir, "materialised once");
+        assert!(Builtin::Sim.version().starts_with("sim-") && Builtin::Sim.version().len() == 20);
     }
 
     fn demo_tokenizer_vocab() -> usize {

@@ -8,6 +8,8 @@
 //! - [`push`]: the checkpoint push protocol, shared by the server and the trainer.
 //! - [`server`]: the tonic services, auth, metrics and the `serve` entry point.
 //! - [`train`]: the training worker (beside `server`, never importing it).
+//! - [`sim`]: the simulated task's recorder and closed-loop evaluation (beside `server`: it uses `train`'s
+//!   dataset writer and the client).
 //! - [`cli`]: the `seeq` subcommands.
 //!
 //! Leaf utilities any layer may use: [`allocator`] (malloc settings for `main`), [`durable`] (atomic, fsynced
@@ -28,6 +30,7 @@ pub mod preprocess;
 pub mod proto;
 pub mod push;
 pub mod server;
+pub mod sim;
 pub mod train;
 
 pub use error::{Error, InputError, Result};

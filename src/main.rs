@@ -59,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         Command::Checkpoints { command } => {
             tokio::runtime::Runtime::new()?.block_on(seeq::cli::checkpoints::run(command))?;
         }
+        Command::Sim { command } => seeq::cli::sim::run(&command)?,
         Command::Score { model, request } => {
             let loaded = model.load()?;
             let out = seeq::cli::score::run(&loaded, &request)?;

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use seeq::train::chunks::{self, ACTION_DIM};
 use seeq::train::dataset::{ColumnMapping, DatasetSpec, FrameImage, LeRobotDataset};
-use seeq::train::objective::{transition, Clock, Objective};
+use seeq::train::objective::{transition, Boundary, Clock, Objective};
 use seeq::train::synthetic::{write_synthetic_dataset, SyntheticSpec, PLACEHOLDER_SUBTASK};
 use serde_json::Value;
 
@@ -221,7 +221,7 @@ fn chunks_on_written_data() {
         assert!(ep.subtask[20..end].iter().all(|s| *s == ep.subtask[20]));
         let spec = Objective::SeeqTdBon.spec();
         let clock = Clock { reference_hz: 150.0, chunk_seconds: 1.0 };
-        let t = transition(&spec, &clock, ep.fps, 20, end);
+        let t = transition(&spec, &clock, ep.fps, 20, Boundary::reached(end));
         match t.bootstrap {
             Some((next, _)) => assert!(end > 20 + fps as usize && next == 20 + fps as usize),
             None => assert!(

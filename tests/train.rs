@@ -213,7 +213,7 @@ fn the_trained_critic_ranks_candidates_by_the_closed_form_optimal_q() {
             let (dx, len) = pushes[i % 3];
             let mut action = pose.clone();
             action[0] += dx;
-            EpisodeData { task: 0, states: vec![pose.clone(); len], actions: vec![action; len], subtask: vec![0; len] }
+            EpisodeData::new(0, vec![pose.clone(); len], vec![action; len], vec![0; len])
         })
         .collect();
     let mut spec = SyntheticSpec::new(30, vec![]).with_candidates(2, 8, 1.0);

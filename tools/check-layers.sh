@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Fails when a module imports a layer above it (ARCHITECTURE.md): model < preprocess < load < engine < push <
-# server; train beside server (neither imports the other); cli on top. Checks `crate::<layer>` paths in src/.
+# server; train beside server (neither imports the other); sim beside server, above train; cli on top.
+# Checks `crate::<layer>` paths in src/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 status=0
@@ -19,6 +20,7 @@ check load.rs "engine|push|server|train|cli"
 check engine "push|server|train|cli"
 check push "server|train|cli"
 check server "train|cli"
-check train "server|cli"
+check train "server|sim|cli"
+check sim "server|cli"
 [ "$status" = 0 ] && echo "check-layers: ok"
 exit "$status"

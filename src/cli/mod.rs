@@ -4,6 +4,7 @@ pub mod bench;
 pub mod checkpoints;
 pub mod eval;
 pub mod score;
+pub mod sim;
 
 use std::path::PathBuf;
 
@@ -96,6 +97,12 @@ pub enum Command {
     Checkpoints {
         #[command(subcommand)]
         command: checkpoints::CheckpointsCommand,
+    },
+    /// The simulated bimanual task: record datasets for `seeq train`, and evaluate the base policy against
+    /// steering through running critics.
+    Sim {
+        #[command(subcommand)]
+        command: sim::SimCommand,
     },
     /// Decode the subtask (if not given) and score the candidates of one request file; prints JSON.
     Score {

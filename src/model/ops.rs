@@ -42,18 +42,18 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
     probs.matmul(&v.contiguous()?)?.reshape((b, heads, t, d))
 }
 
-/// transformers' `gelu_pytorch_tanh`.
+/// transformers' `gelu_pytorch_tanh` (differentiable: the CPU kernel has a backward pass).
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    if cpu_inference(&[x]) {
-        return x.contiguous()?.apply_op1_no_bwd(&kernels::Gelu);
+    if x.device().is_cpu() {
+        return x.contiguous()?.apply_op1(kernels::Gelu);
     }
     x.gelu()
 }
 
-/// GeGLU's gelu(gate) * up.
+/// GeGLU's gelu(gate) * up (differentiable: the CPU kernel has a backward pass).
 pub fn gelu_mul(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
-    if cpu_inference(&[gate, up]) {
-        return gate.contiguous()?.apply_op2_no_bwd(&up.contiguous()?, &kernels::GeluMul);
+    if gate.device().is_cpu() && up.device().is_cpu() {
+        return gate.contiguous()?.apply_op2(&up.contiguous()?, kernels::GeluMul);
     }
     gate.gelu()? * up
 }

@@ -54,7 +54,10 @@ pub fn checkpoint_loader(config: &ServeConfig) -> Loader {
         });
         let mut critic = match activated {
             Some(critic) => critic,
-            None => LoadedCritic::load(config.checkpoint.as_deref(), &device, config.dtype)?,
+            None => {
+                let spec = crate::demo::checkpoint_or_builtin(config.checkpoint.as_deref(), config.builtin)?;
+                LoadedCritic::load(Some(&spec), &device, config.dtype)?
+            }
         };
         critic.preprocessor = critic.preprocessor.with_limits(config.request_limits());
         let version = model_version(&critic);
@@ -72,11 +75,14 @@ fn activated_version(config: &ServeConfig) -> Option<std::path::PathBuf> {
     store.active().map(|version| store.dir(&version))
 }
 
-/// The version a checkpoint is served under: `demo-<seed>` for the demo, a directory's name, or the hub id.
+/// The version a checkpoint is served under: `demo-<seed>` or `sim-<hash>` for the built-in ones, a
+/// directory's name, or the hub id.
 pub fn model_version(critic: &LoadedCritic) -> String {
     let source = std::path::Path::new(&critic.files.source);
-    if crate::demo::builtin_demo_dir().is_ok_and(|demo| demo.as_path() == source) {
-        return format!("demo-{:x}", crate::demo::DEMO_SEED);
+    for builtin in [crate::demo::Builtin::Demo, crate::demo::Builtin::Sim] {
+        if builtin.dir().is_ok_and(|dir| dir.as_path() == source) {
+            return builtin.version();
+        }
     }
     match source.file_name().filter(|_| source.is_dir()) {
         Some(name) => name.to_string_lossy().into_owned(),

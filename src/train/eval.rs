@@ -195,13 +195,12 @@ pub fn evaluate(trainer: &Trainer, options: &EvalOptions) -> anyhow::Result<Eval
                     (beaten == others, beaten as f64 / others as f64, others)
                 });
                 let boundary = trainer.return_boundary(e, t);
-                let seconds = (boundary - t) as f64 / ep.fps;
                 scored.push(Frame {
                     episode_index: ep.index,
                     frame: t,
                     q: demo as f64,
                     target,
-                    mc_return: trainer.clock().discount(trainer.objective().gamma, seconds),
+                    mc_return: boundary.reward(trainer.objective(), trainer.clock(), ep.fps, t),
                     annotated: ep.subtask_text(&dataset.subtasks, t).map(String::from),
                     decoded: decoded_ids.map(|ids| prompt.decode(&ids)),
                     versus,

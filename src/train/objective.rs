@@ -110,16 +110,40 @@ impl Transition {
     }
 }
 
-/// The transition at `frame` of an episode whose return boundary (end of the active subtask, or of the
-/// episode) is at `boundary` (first frame past it), at `fps`.
+/// Where a return ends: the first frame past the active subtask (or the episode), and whether getting there
+/// earns the reward. It does not where a failed episode ran out of time with that subtask still active.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Boundary {
+    pub frame: usize,
+    pub rewarded: bool,
+}
+
+impl Boundary {
+    /// A subtask (or task) completed at `frame`.
+    pub fn reached(frame: usize) -> Self {
+        Self { frame, rewarded: true }
+    }
+
+    /// The discounted reward for a return from `frame` at `fps`: gamma^(c * dt_boundary), or 0 when unrewarded.
+    pub fn reward(&self, spec: &ObjectiveSpec, clock: &Clock, fps: f64, frame: usize) -> f64 {
+        if self.rewarded {
+            clock.discount(spec.gamma, (self.frame - frame) as f64 / fps)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// The transition at `frame` of an episode whose return ends at `boundary`, at `fps`.
 ///
 /// The reward 1 arrives when the boundary is crossed: if that happens within this chunk's window the
-/// transition is terminal with reward gamma^(c * dt_boundary); otherwise it earns 0 and bootstraps from the
-/// frame one window later with discount gamma^(cT). Monte-Carlo never bootstraps.
-pub fn transition(spec: &ObjectiveSpec, clock: &Clock, fps: f64, frame: usize, boundary: usize) -> Transition {
-    let to_boundary = clock.discount(spec.gamma, (boundary - frame) as f64 / fps);
+/// transition is terminal with reward gamma^(c * dt_boundary) (0 if the boundary is a time-out); otherwise it
+/// earns 0 and bootstraps from the frame one window later with discount gamma^(cT). Monte-Carlo never
+/// bootstraps.
+pub fn transition(spec: &ObjectiveSpec, clock: &Clock, fps: f64, frame: usize, boundary: Boundary) -> Transition {
+    let to_boundary = boundary.reward(spec, clock, fps, frame);
     let next = frame + clock.window(fps);
-    if spec.backup == Backup::MonteCarlo || boundary <= next {
+    if spec.backup == Backup::MonteCarlo || boundary.frame <= next {
         return Transition { frame, reward: to_boundary, bootstrap: None };
     }
     Transition { frame, reward: 0.0, bootstrap: Some((next, clock.discount(spec.gamma, clock.chunk_seconds))) }
@@ -144,12 +168,12 @@ mod tests {
     fn boundary_inside_the_window_is_terminal_with_the_reward_discounted_to_it() {
         let spec = Objective::SeeqTdBon.spec();
         // 30 fps, window 30 frames; the subtask ends 12 frames = 0.4 s ahead: 0.999^(150*0.4) = 0.999^60.
-        let t = transition(&spec, &CLOCK, 30.0, 100, 112);
+        let t = transition(&spec, &CLOCK, 30.0, 100, Boundary::reached(112));
         close(t.reward, 0.999f64.powi(60));
         assert_eq!(t.bootstrap, None);
         close(t.target(Some(123.0)), 0.999f64.powi(60));
         // Exactly at the window's end still counts as inside: 30 frames = 1 s -> 0.999^150.
-        let t = transition(&spec, &CLOCK, 30.0, 0, 30);
+        let t = transition(&spec, &CLOCK, 30.0, 0, Boundary::reached(30));
         close(t.reward, 0.999f64.powi(150));
         assert_eq!(t.bootstrap, None);
     }
@@ -157,7 +181,7 @@ mod tests {
     #[test]
     fn boundary_past_the_window_bootstraps_with_gamma_to_the_c_t() {
         let spec = Objective::SeeqTdBon.spec();
-        let t = transition(&spec, &CLOCK, 30.0, 10, 41);
+        let t = transition(&spec, &CLOCK, 30.0, 10, Boundary::reached(41));
         assert_eq!(t.reward, 0.0);
         let (next, discount) = t.bootstrap.unwrap();
         assert_eq!(next, 40);
@@ -169,24 +193,36 @@ mod tests {
     fn thirty_and_fifty_fps_share_one_timeline() {
         let spec = Objective::SeeqTdBon.spec();
         // 0.6 s to the boundary is 18 frames at 30 fps and 30 frames at 50 fps: the same reward.
-        let a = transition(&spec, &CLOCK, 30.0, 0, 18);
-        let b = transition(&spec, &CLOCK, 50.0, 0, 30);
+        let a = transition(&spec, &CLOCK, 30.0, 0, Boundary::reached(18));
+        let b = transition(&spec, &CLOCK, 50.0, 0, Boundary::reached(30));
         close(a.reward, b.reward);
         close(a.reward, 0.999f64.powi(90));
         // One window is 30 frames at 30 fps and 50 at 50 fps: both bootstrap one second ahead.
-        assert_eq!(transition(&spec, &CLOCK, 30.0, 0, 100).bootstrap.unwrap().0, 30);
-        assert_eq!(transition(&spec, &CLOCK, 50.0, 0, 100).bootstrap.unwrap().0, 50);
+        assert_eq!(transition(&spec, &CLOCK, 30.0, 0, Boundary::reached(100)).bootstrap.unwrap().0, 30);
+        assert_eq!(transition(&spec, &CLOCK, 50.0, 0, Boundary::reached(100)).bootstrap.unwrap().0, 50);
         assert_eq!((CLOCK.window(30.0), CLOCK.window(50.0)), (30, 50));
     }
 
     #[test]
     fn task_scope_uses_its_own_gamma_and_mc_never_bootstraps() {
         let mc = Objective::TaskMc.spec();
-        let t = transition(&mc, &CLOCK, 50.0, 0, 500);
+        let t = transition(&mc, &CLOCK, 50.0, 0, Boundary::reached(500));
         close(t.reward, 0.9995f64.powf(150.0 * 10.0));
         assert_eq!(t.bootstrap, None);
-        let td = transition(&Objective::TaskTdBon.spec(), &CLOCK, 50.0, 0, 500);
+        let td = transition(&Objective::TaskTdBon.spec(), &CLOCK, 50.0, 0, Boundary::reached(500));
         close(td.bootstrap.unwrap().1, 0.9995f64.powi(150));
+    }
+
+    #[test]
+    fn a_time_out_earns_nothing() {
+        let timeout = Boundary { frame: 20, rewarded: false };
+        let spec = Objective::SeeqTdBon.spec();
+        // Within the window: terminal with no reward. Beyond it: an ordinary bootstrap.
+        assert_eq!(transition(&spec, &CLOCK, 30.0, 0, timeout), Transition { frame: 0, reward: 0.0, bootstrap: None });
+        let far = Boundary { frame: 100, rewarded: false };
+        assert_eq!(transition(&spec, &CLOCK, 30.0, 0, far).bootstrap.unwrap().0, 30);
+        let mc = transition(&Objective::TaskMc.spec(), &CLOCK, 30.0, 0, far);
+        assert_eq!((mc.reward, mc.bootstrap), (0.0, None));
     }
 
     #[test]

@@ -150,6 +150,29 @@ pub struct EpisodeData {
     pub actions: Vec<Vec<f32>>,
     /// Active subtask per frame (index into [`SyntheticSpec::subtasks`]).
     pub subtask: Vec<usize>,
+    /// Camera frames, `[camera][frame]` -> RGB8 pixels (`image_size`² x 3); None: synthetic frames that encode
+    /// the episode's progress.
+    pub images: Option<Vec<Vec<Vec<u8>>>>,
+    /// Cached candidates, chunk-wise deltas `[frame][candidate][step][dim]` flattened (N and H as in
+    /// `spec.candidates`); None: noisy variants of the recorded chunk.
+    pub candidates: Option<Vec<f32>>,
+    /// Whether the episode completed its task; false: its last subtask was still active when it ended, and it
+    /// earns no reward there. Written to `meta/episodes.jsonl` as `success`.
+    pub success: bool,
+}
+
+impl EpisodeData {
+    /// A successful episode with synthetic frames and candidates.
+    pub fn new(task: usize, states: Vec<Vec<f32>>, actions: Vec<Vec<f32>>, subtask: Vec<usize>) -> Self {
+        Self { task, states, actions, subtask, images: None, candidates: None, success: true }
+    }
+
+    fn pixels(&self, size: u32, camera: usize, frame: usize) -> std::borrow::Cow<'_, [u8]> {
+        match &self.images {
+            Some(images) => std::borrow::Cow::Borrowed(&images[camera][frame]),
+            None => std::borrow::Cow::Owned(frame_pixels(size, camera, frame, self.states.len())),
+        }
+    }
 }
 
 /// The smooth random episodes `spec` describes.
@@ -161,12 +184,12 @@ pub fn synthetic_episodes(spec: &SyntheticSpec) -> Vec<EpisodeData> {
         .enumerate()
         .map(|(e, &n)| {
             let motion = Motion::random(&mut rng);
-            EpisodeData {
-                task: spec.task_of(e),
-                states: (0..n).map(|i| motion.pose(i as f64 / fps, i as f64 / n as f64)).collect(),
-                actions: (0..n).map(|i| motion.pose((i + 1) as f64 / fps, (i + 1) as f64 / n as f64)).collect(),
-                subtask: (0..n).map(|i| spec.subtask_at(e, i)).collect(),
-            }
+            EpisodeData::new(
+                spec.task_of(e),
+                (0..n).map(|i| motion.pose(i as f64 / fps, i as f64 / n as f64)).collect(),
+                (0..n).map(|i| motion.pose((i + 1) as f64 / fps, (i + 1) as f64 / n as f64)).collect(),
+                (0..n).map(|i| spec.subtask_at(e, i)).collect(),
+            )
         })
         .collect()
 }
@@ -213,10 +236,19 @@ pub fn write_episodes(root: &Path, spec: &SyntheticSpec, episodes: &[EpisodeData
                 slots
             })
             .collect();
+        let pixel_len = (spec.image_size as usize).pow(2) * 3;
+        ensure!(
+            episode.images.as_ref().is_none_or(|cams| cams.len() == spec.cameras.len()
+                && cams.iter().all(|frames| frames.len() == n && frames.iter().all(|px| px.len() == pixel_len))),
+            "episode {e}: images need one {0}x{0} RGB8 frame per camera and frame",
+            spec.image_size
+        );
         let images: Vec<Vec<Vec<u8>>> = (0..spec.cameras.len())
-            .map(|c| (0..n).map(|i| frame_png(spec.image_size, c, i, n)).collect::<Result<_>>())
+            .map(|c| (0..n).map(|i| png(spec.image_size, &episode.pixels(spec.image_size, c, i))).collect())
             .collect::<Result<_>>()?;
-        let pixel_stats: Vec<Value> = (0..spec.cameras.len()).map(|c| image_stats(spec.image_size, c, n)).collect();
+        let pixel_stats: Vec<Value> = (0..spec.cameras.len())
+            .map(|c| image_stats((0..n).map(|i| episode.pixels(spec.image_size, c, i))))
+            .collect();
         let timestamps: Vec<f32> = (0..n).map(|i| (i as f64 / fps) as f32).collect();
         let frames: Vec<i64> = (0..n as i64).collect();
         let index: Vec<i64> = (global_index..global_index + n as i64).collect();
@@ -238,7 +270,9 @@ pub fn write_episodes(root: &Path, spec: &SyntheticSpec, episodes: &[EpisodeData
         };
         write_episode_parquet(&file, spec, &columns)?;
 
-        episodes_lines.push(json!({"episode_index": e, "tasks": [spec.tasks[episode.task]], "length": n}));
+        episodes_lines.push(
+            json!({"episode_index": e, "tasks": [spec.tasks[episode.task]], "length": n, "success": episode.success}),
+        );
         let mut stats = serde_json::Map::new();
         stats.insert("action".into(), vector_stats(actions));
         stats.insert("observation.state".into(), vector_stats(states));
@@ -256,7 +290,19 @@ pub fn write_episodes(root: &Path, spec: &SyntheticSpec, episodes: &[EpisodeData
         stats_lines.push(json!({"episode_index": e, "stats": stats}));
 
         if let Some(c) = &spec.candidates {
-            write_candidates(root, e, actions, states, fps, c, &mut rng)?;
+            let data = match &episode.candidates {
+                Some(given) => {
+                    ensure!(
+                        given.len() == n * c.count * c.horizon * ACTION_DIM,
+                        "episode {e}: candidates need {n} x {} x {} x {ACTION_DIM} values",
+                        c.count,
+                        c.horizon
+                    );
+                    given.clone()
+                }
+                None => noisy_candidates(actions, states, fps, c, &mut rng)?,
+            };
+            write_candidates(root, e, n, fps, c, &data)?;
         }
     }
 
@@ -396,24 +442,26 @@ fn frame_pixels(size: u32, camera: usize, frame: usize, n: usize) -> Vec<u8> {
     px
 }
 
-fn frame_png(size: u32, camera: usize, frame: usize, n: usize) -> Result<Vec<u8>> {
+fn png(size: u32, pixels: &[u8]) -> Result<Vec<u8>> {
     use image::ImageEncoder;
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(&frame_pixels(size, camera, frame, n), size, size, image::ExtendedColorType::Rgb8)
-        .context("encoding a synthetic PNG")?;
+        .write_image(pixels, size, size, image::ExtendedColorType::Rgb8)
+        .context("encoding a PNG frame")?;
     Ok(out)
 }
 
-/// LeRobot's per-episode image stats: per channel, in [0, 1], shaped [3, 1, 1].
-fn image_stats(size: u32, camera: usize, n: usize) -> Value {
+/// LeRobot's per-episode image stats of one camera's frames: per channel, in [0, 1], shaped [3, 1, 1].
+fn image_stats<P: AsRef<[u8]>>(frames: impl Iterator<Item = P>) -> Value {
     let mut min = [f64::MAX; 3];
     let mut max = [f64::MIN; 3];
     let mut sum = [0f64; 3];
     let mut sq = [0f64; 3];
     let mut count = 0f64;
-    for i in 0..n {
-        for p in frame_pixels(size, camera, i, n).chunks_exact(3) {
+    let mut frames_seen = 0usize;
+    for frame in frames {
+        frames_seen += 1;
+        for p in frame.as_ref().chunks_exact(3) {
             for c in 0..3 {
                 let v = p[c] as f64 / 255.0;
                 min[c] = min[c].min(v);
@@ -427,7 +475,7 @@ fn image_stats(size: u32, camera: usize, n: usize) -> Value {
     let mean: Vec<f64> = sum.iter().map(|s| s / count).collect();
     let std: Vec<f64> = sq.iter().zip(&mean).map(|(q, m)| (q / count - m * m).max(0.0).sqrt()).collect();
     let nest = |v: &[f64]| json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>());
-    json!({"min": nest(&min), "max": nest(&max), "mean": nest(&mean), "std": nest(&std), "count": [n]})
+    json!({"min": nest(&min), "max": nest(&max), "mean": nest(&mean), "std": nest(&std), "count": [frames_seen]})
 }
 
 /// Per-dimension min / max / mean / std / count, as LeRobot's `get_feature_stats` (axis 0).
@@ -558,16 +606,14 @@ fn write_episode_parquet(path: &Path, spec: &SyntheticSpec, cols: &EpisodeColumn
     Ok(())
 }
 
-fn write_candidates(
-    root: &Path,
-    episode: usize,
+/// Candidate 0 the recorded chunk, the others noisy variants of it (noise growing with the index).
+fn noisy_candidates(
     actions: &[Vec<f32>],
     states: &[Vec<f32>],
     fps: f64,
     c: &SyntheticCandidates,
     rng: &mut ChaCha8Rng,
-) -> Result<()> {
-    ensure!(c.count > 0 && c.horizon > 0, "candidates need N >= 1 and H >= 1");
+) -> Result<Vec<f32>> {
     let n = actions.len();
     let mut data = Vec::with_capacity(n * c.count * c.horizon * ACTION_DIM);
     for t in 0..n {
@@ -588,6 +634,19 @@ fn write_candidates(
             }
         }
     }
+    Ok(data)
+}
+
+/// `data`: `[n][count][horizon][14]` chunk-wise deltas.
+fn write_candidates(
+    root: &Path,
+    episode: usize,
+    n: usize,
+    fps: f64,
+    c: &SyntheticCandidates,
+    data: &[f32],
+) -> Result<()> {
+    ensure!(c.count > 0 && c.horizon > 0, "candidates need N >= 1 and H >= 1");
     let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
     let view =
         safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![n, c.count, c.horizon, ACTION_DIM], &bytes)

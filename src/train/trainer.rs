@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use super::chunks::{chunk_at, subtask_end, valid_steps, ACTION_DIM};
 use super::config::{PushFailure, TrainConfig, Trainable};
 use super::dataset::{CachedCandidates, DatasetSpec, LeRobotDataset};
-use super::objective::{transition, Backup, Clock, ObjectiveSpec, Scope, Transition};
+use super::objective::{transition, Backup, Boundary, Clock, ObjectiveSpec, Scope, Transition};
 use super::optim::{ema_update, AdamW, AdamWParams, CosineSchedule};
 use super::run_log::RunLog;
 pub use super::run_log::StepStats;
@@ -388,13 +388,14 @@ impl Trainer {
     }
 
     /// Where the return of frame `frame` of episode `episode` ends: the first frame past its subtask (or past
-    /// the episode, for task-scoped objectives).
-    pub fn return_boundary(&self, episode: usize, frame: usize) -> usize {
+    /// the episode, for task-scoped objectives). The end of a failed episode earns nothing.
+    pub fn return_boundary(&self, episode: usize, frame: usize) -> Boundary {
         let ep = &self.dataset.episodes[episode];
-        match self.spec.scope {
+        let end = match self.spec.scope {
             Scope::Subtask => subtask_end(&ep.subtask, frame),
             Scope::Task => ep.len(),
-        }
+        };
+        Boundary { frame: end, rewarded: ep.success || end < ep.len() }
     }
 
     fn transition(&self, sample: Sample) -> Transition {

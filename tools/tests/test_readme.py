@@ -74,6 +74,7 @@ BLOCKS: dict[str, tuple[str, str]] = {
     "score_cli": ("sh", "-- score --checkpoint"),
     "converter": ("sh", "tools/convert_orbax.py"),
     "request_json": ("json", '"task": "fold the towel"'),
+    "sim": ("sh", "sim eval --critic"),
 }
 
 # Lines that are not run, exactly as written in the README, with the reason. Only set-up that IS the suite's own.
@@ -97,6 +98,7 @@ SUBSTITUTIONS: list[tuple[str, str, str]] = [
     (r"/path/to/SeeQ-3B\b", "{orbax}", "the tiny Orbax checkpoint with SeeQ-3B's tree"),
     (r"/path/to/norm_stats\.json\b", "{norm}", "its openpi norm_stats.json"),
     (r"/models/seeq-3b\b", "{tmp}/models/seeq-3b", "the converted checkpoint (the converter block writes it)"),
+    (r"(?<=sim eval) --critic", " --episodes 4 --critic", "4 episodes, not 200: the suite checks that the commands run; tools/sim-recipe.sh measures"),
 ]
 # Not text: the environment every block runs with (besides PATH with the client venv first, and no SEEQ_* from the
 # caller). `serve` also gets SEEQ_GRPC_ADDR / SEEQ_METRICS_ADDR = 127.0.0.1:{grpc} / :{metrics} (CARGO_STANDIN).
@@ -629,7 +631,7 @@ def test_links_point_into_the_repository():
 
 def test_repository_paths_in_the_readme_exist():
     """Paths the README names in backticks (`src/...`, `tools/...`) exist."""
-    tops = ("src/", "tools/", "tests/", "config/", "proto/", "clients/", "docs/", "benches/", "docker/", "deploy/", "sim/")
+    tops = ("src/", "tools/", "tests/", "config/", "proto/", "clients/", "docs/", "benches/", "docker/", "deploy/", "crates/", "assets/")
     # Made by the set-up, not committed: absent on a fresh clone until tools/buf/lint.sh has run.
     generated = {"tools/buf/node_modules"}
     missing = []
@@ -774,6 +776,17 @@ def test_train_block(doc):
     assert report["episodes"] == [3] and report["frames"] > 0, report
     assert (doc.view / "runs" / "demo-eval" / "plots" / "episode_000003.png").is_file()
     RAN.add("train")
+
+
+def test_sim_block(doc, installed_client):
+    with run_sh(doc, block("sim")) as ran:
+        info = model_info(doc, ran.ports["grpc"])
+    # the built-in sim critic served, then base and steered evaluated on the same episodes
+    assert info["model_version"].startswith("sim-"), info
+    rows = {line.split()[0]: line.split() for line in ran.output.splitlines() if line.split()[:1] in (["base"], ["steered"])}
+    assert set(rows) == {"base", "steered"} and rows["base"][1] == rows["steered"][1] == "4", ran.output[-4000:]
+    assert (doc.view / "sim-eval" / "success.png").is_file() and (doc.view / "sim-eval" / "value-curve.png").is_file()
+    RAN.add("sim")
 
 
 def test_score_cli_block(doc):

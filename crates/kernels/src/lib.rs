@@ -6,11 +6,12 @@
 //! one pass over memory, split across rayon's pool (the one candle's GEMMs use), with an exp the compiler
 //! vectorizes, compiled for AVX-512 / AVX2+FMA / NEON and chosen at run time (`multiversion`). Inputs and
 //! outputs are those of candle's ops; only the last bits differ (the exp below is within 2 ulp of libm's, and
-//! sums run in a different order). The critic (`seeq::model::ops`) uses them for CPU inference; other devices, and
-//! training (these have no backward pass), keep candle's ops.
+//! sums run in a different order). The critic (`seeq::model::ops`) uses them on the CPU; other devices keep
+//! candle's ops. GELU and GeGLU have a backward pass (through [`GeluGrad`], GELU's derivative fused with the
+//! incoming gradient), so training runs them too; the softmax has none, and training keeps candle's.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use half::{bf16, f16};
 use multiversion::multiversion;
 use rayon::prelude::*;
@@ -54,6 +55,21 @@ fn exp(x: f32) -> f32 {
 fn gelu(v: f32) -> f32 {
     const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
     v / (1.0 + exp(-TWO_SQRT_2_OVER_PI * (v + 0.044_715 * v * v * v)))
+}
+
+/// d gelu / dv = s + v s (1 - s) 2u', with s = sigmoid(2u) and u' = sqrt(2/pi) (1 + 3 0.044715 v^2).
+#[inline(always)]
+fn gelu_derivative(v: f32) -> f32 {
+    const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
+    let s = 1.0 / (1.0 + exp(-TWO_SQRT_2_OVER_PI * (v + 0.044_715 * v * v * v)));
+    s + v * s * (1.0 - s) * TWO_SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044_715 * v * v)
+}
+
+#[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+fn gelu_grad_slice(x: &[f32], grad: &[f32], out: &mut [f32]) {
+    for ((o, &v), &g) in out.iter_mut().zip(x).zip(grad) {
+        *o = g * gelu_derivative(v);
+    }
 }
 
 #[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma", "aarch64+neon"))]
@@ -218,6 +234,23 @@ impl CustomOp1 for Gelu {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         elementwise(self.name(), &[(storage, layout)], |x, out| gelu_slice(x[0], out))
     }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluGrad)?))
+    }
+}
+
+/// GELU's backward: `grad * gelu'(x)` for (x, grad).
+pub struct GeluGrad;
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "seeq-gelu-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        elementwise(self.name(), &[(s1, l1), (s2, l2)], |x, out| gelu_grad_slice(x[0], x[1], out))
+    }
 }
 
 /// GeGLU's GELU(gate) * up, in one pass.
@@ -230,6 +263,20 @@ impl CustomOp2 for GeluMul {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         elementwise(self.name(), &[(s1, l1), (s2, l2)], |x, out| gelu_mul_slice(x[0], x[1], out))
+    }
+
+    /// d gate = grad * up * gelu'(gate), d up = grad * gelu(gate).
+    fn bwd(
+        &self,
+        gate: &Tensor,
+        up: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gate, grad) = (gate.contiguous()?, grad_res.contiguous()?);
+        let d_gate = gate.apply_op2_no_bwd(&(&grad * up)?, &GeluGrad)?;
+        let d_up = (gate.apply_op1_no_bwd(&Gelu)? * grad)?;
+        Ok((Some(d_gate), Some(d_up)))
     }
 }
 
@@ -314,6 +361,29 @@ mod tests {
             }
         }
         assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn gelu_and_geglu_gradients_are_candles() {
+        // candle's gelu backward (its own formula, composed of tensor ops) as the reference, on values where the
+        // derivative is not flat, for both ops and both of GeGLU's inputs.
+        let device = Device::Cpu;
+        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 2.0, (7, 333), &device).unwrap()).unwrap();
+        let up = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (7, 333), &device).unwrap()).unwrap();
+        let weight = Tensor::randn(0f32, 1.0, (7, 333), &device).unwrap();
+        let loss = |y: Tensor| (y * &weight).unwrap().sum_all().unwrap();
+        let ours = loss(x.as_tensor().apply_op1(Gelu).unwrap()).backward().unwrap();
+        let theirs = loss(x.as_tensor().gelu().unwrap()).backward().unwrap();
+        let close = |a: &Tensor, b: &Tensor| {
+            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let scale = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-5 * scale.max(1.0), "max |diff| {diff} (scale {scale})");
+        };
+        close(ours.get(&x).unwrap(), theirs.get(&x).unwrap());
+        let ours = loss(x.as_tensor().apply_op2(up.as_tensor(), GeluMul).unwrap()).backward().unwrap();
+        let theirs = loss((x.as_tensor().gelu().unwrap() * up.as_tensor()).unwrap()).backward().unwrap();
+        close(ours.get(&x).unwrap(), theirs.get(&x).unwrap());
+        close(ours.get(&up).unwrap(), theirs.get(&up).unwrap());
     }
 
     #[test]

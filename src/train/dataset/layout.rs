@@ -103,6 +103,9 @@ pub(super) struct EpisodeMeta {
     pub videos: BTreeMap<String, VideoSpan>,
     /// The metadata file that lists the episode (for messages).
     pub listed_in: String,
+    /// An optional per-episode `success` (recorded rollouts, e.g. `seeq sim record`); absent: a demonstration,
+    /// which completes its task.
+    pub success: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -166,6 +169,8 @@ fn read_v2_episodes(root: &Path, info: &DatasetInfo, video_features: &[&str]) ->
         #[serde(default)]
         tasks: Vec<String>,
         length: usize,
+        #[serde(default)]
+        success: Option<bool>,
     }
     let chunks_size = if info.chunks_size == 0 { 1000 } else { info.chunks_size };
     read_jsonl::<EpisodeLine>(&root.join(EPISODES_PATH))?
@@ -188,6 +193,7 @@ fn read_v2_episodes(root: &Path, info: &DatasetInfo, video_features: &[&str]) ->
                 data_file,
                 videos,
                 listed_in: EPISODES_PATH.to_string(),
+                success: line.success.unwrap_or(true),
             })
         })
         .collect()
@@ -227,7 +233,7 @@ fn read_v3_episodes(root: &Path, info: &DatasetInfo, video_features: &[&str]) ->
     let mut episodes = Vec::new();
     for file in v3_episode_files(root)? {
         let listed_in = file.strip_prefix(root).unwrap_or(&file).display().to_string();
-        for (i, row) in read_table(&file, &required, &["tasks"])?.iter().enumerate() {
+        for (i, row) in read_table(&file, &required, &["tasks", "success"])?.iter().enumerate() {
             let int = |name: &str| index_column(row, name, &file, i);
             let data = [
                 ("chunk_index", TemplateValue::Int(int("data/chunk_index")?)),
@@ -265,6 +271,7 @@ fn read_v3_episodes(root: &Path, info: &DatasetInfo, video_features: &[&str]) ->
                 data_file: template_path(root, "data_path", &info.data_path, &data)?,
                 videos,
                 listed_in: listed_in.clone(),
+                success: !matches!(column(row, "success"), Some(Field::Bool(false))),
             });
         }
     }

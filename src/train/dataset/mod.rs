@@ -5,7 +5,8 @@
 //! [`Layout`]):
 //! - `meta/info.json`: fps, features (dtype / shape / names / info), the `data_path` and `video_path` templates,
 //!   `chunks_size`, totals;
-//! - v2.0 / v2.1: `meta/episodes.jsonl` (`{episode_index, tasks: [..], length}` per line), `meta/tasks.jsonl`
+//! - v2.0 / v2.1: `meta/episodes.jsonl` (`{episode_index, tasks: [..], length}` per line, and an optional
+//!   `success`: false for a recorded rollout that failed), `meta/tasks.jsonl`
 //!   (`{task_index, task}`), a parquet file per episode and an mp4 per episode and video camera;
 //! - v3.0 (lerobot >= 0.4): `meta/episodes/chunk-*/file-*.parquet` (one row per episode: `length`, its data file's
 //!   `data/chunk_index` / `data/file_index`, and per video key `videos/<key>/chunk_index`, `file_index` and
@@ -170,6 +171,9 @@ pub struct Episode {
     pub row_group_starts: Arc<[usize]>,
     /// Video feature of each video camera -> where the episode is in its mp4.
     pub videos: BTreeMap<String, VideoSpan>,
+    /// Whether the episode completed its task (false: the subtask active at its end was never finished, so
+    /// reaching the end earns nothing).
+    pub success: bool,
 }
 
 impl Episode {

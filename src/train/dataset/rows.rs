@@ -188,6 +188,7 @@ fn read_data_file(file: &Path, wanted: &[&EpisodeMeta], spec: &RowSpec<'_>) -> R
                 first_row: rows.first_row.unwrap_or(0),
                 row_group_starts: row_group_starts.clone(),
                 videos: meta.videos.clone(),
+                success: meta.success,
             })
         })
         .collect()

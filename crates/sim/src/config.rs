@@ -64,14 +64,14 @@ impl Default for NoiseConfig {
         NoiseConfig {
             grasp_sigma: 0.004,
             grasp_sigma_bad: 0.025,
-            grasp_bad_prob: 0.6,
+            grasp_bad_prob: 0.7,
             grasp_z_scale: 0.5,
             release_sigma: 0.012,
             release_sigma_bad: 0.06,
             release_bad_prob: 0.35,
-            wrong_target_prob: 0.1,
-            distractor_pull_prob: 0.2,
-            hesitate_prob: 0.2,
+            wrong_target_prob: 0.03,
+            distractor_pull_prob: 0.05,
+            hesitate_prob: 0.3,
             hesitate_speed: [0.1, 0.4],
             rpy_sigma: 0.02,
         }

@@ -21,4 +21,4 @@ pub use config::{GraspTolerance, NoiseConfig, TaskConfig};
 pub use policy::{BasePolicy, Chunk};
 pub use render::{Camera, Rgb8Image};
 pub use rollout::{rollout, rollout_world, Episode, Frame, RolloutOptions};
-pub use world::{Color, Goal, Layout, PlaceStep, World};
+pub use world::{vocabulary, Color, Goal, Layout, PlaceStep, World};

@@ -42,6 +42,15 @@ impl Color {
     }
 }
 
+/// Every word the instructions and subtasks are made of, for a word-level tokenizer: each instruction is
+/// "put the C block in the C tray" with ", then the C block in the C tray" per further step, and each subtask
+/// "pick up the C block" or "place the C block in the C tray".
+pub fn vocabulary() -> Vec<&'static str> {
+    let mut words = vec!["put", "the", "block", "in", "tray", "then", "pick", "up", "place"];
+    words.extend(Color::ALL.map(Color::name));
+    words
+}
+
 /// Where a block is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rest {
