@@ -58,18 +58,20 @@ impl Preset {
             Preset::Demo | Preset::Sim => tokenizer_vocab,
             _ => Self::PALIGEMMA_VOCAB.max(tokenizer_vocab),
         };
+        // The sim critic reads what the sim renders and scores the chunks its policy proposes.
+        let sim_task = seeq_sim::TaskConfig::default();
         let (vision, text) = match self {
             Preset::Demo => (vision(64, 128, 2, 4), text(128, 256, 2, 4, 32, vocab_size)),
             Preset::Small => (vision(384, 1536, 6, 6), text(512, 2048, 6, 8, 64, vocab_size)),
             Preset::Medium => (vision(384, 1536, 6, 6), text(1024, 4096, 8, 8, 128, vocab_size)),
             Preset::Seeq3b => (vision(1152, 4304, 27, 16), text(2048, 16384, 18, 8, 256, vocab_size)),
             Preset::Sim => {
-                let vision = VisionConfig { image_size: SIM_IMAGE_SIZE, patch_size: 8, ..vision(96, 384, 2, 4) };
+                let vision = VisionConfig { image_size: sim_task.image_size, patch_size: 8, ..vision(96, 384, 2, 4) };
                 (vision, text(160, 640, 4, 4, 40, vocab_size))
             }
         };
         let (action_horizon, max_subtask_tokens, max_task_tokens) = match self {
-            Preset::Sim => (seeq_sim::TaskConfig::default().horizon, 12, 48),
+            Preset::Sim => (sim_task.horizon, 12, 48),
             _ => (60, 16, 128),
         };
         CheckpointConfig {
@@ -114,9 +116,6 @@ impl Preset {
         }
     }
 }
-
-/// Side of the sim critic's camera images (the sim renders them at this size).
-pub const SIM_IMAGE_SIZE: usize = 32;
 
 fn vision(hidden: usize, mlp: usize, layers: usize, heads: usize) -> VisionConfig {
     VisionConfig {
@@ -316,52 +315,62 @@ const SIM_CRITIC: [(&str, &[u8]); 4] = [
 ];
 
 impl Builtin {
-    /// The checkpoint directory, materialised once under the system temp directory so that it loads through
-    /// the same path as any other checkpoint. Concurrent starts agree on one complete copy.
+    /// Where the checkpoint lives under the system temp directory (nothing is written: see [`Self::dir`]).
+    pub fn path(self) -> std::path::PathBuf {
+        let name = match self {
+            Builtin::Demo => format!("seeq-demo-{}-{DEMO_SEED:x}", env!("CARGO_PKG_VERSION")),
+            Builtin::Sim => format!("seeq-{}", self.version()),
+        };
+        std::env::temp_dir().join(name)
+    }
+
+    /// The checkpoint directory, materialised once at [`Self::path`] so that it loads through the same path as
+    /// any other checkpoint. Concurrent starts agree on one complete copy.
     pub fn dir(self) -> Result<std::path::PathBuf> {
-        match self {
-            Builtin::Demo => builtin_demo_dir(),
-            Builtin::Sim => {
-                let dir = std::env::temp_dir().join(format!("seeq-{}", self.version()));
-                if dir.join(CONFIG_FILE).is_file() {
-                    return Ok(dir);
-                }
-                crate::durable::create_dir(&dir, |staging| {
-                    SIM_CRITIC.iter().try_for_each(|(name, bytes)| std::fs::write(staging.join(name), bytes))?;
-                    Ok(())
-                })
-                .map_err(|e| Error::checkpoint(&dir, format!("writing the built-in sim critic: {e:#}")))?;
-                Ok(dir)
+        let dir = self.path();
+        if dir.join(CONFIG_FILE).is_file() {
+            return Ok(dir);
+        }
+        let written = match self {
+            Builtin::Demo => {
+                let random = RandomCheckpoint::new(Preset::Demo, DEMO_SEED)?;
+                crate::durable::create_dir(&dir, |staging| write_files(staging, &random.contents()))
             }
+            Builtin::Sim => crate::durable::create_dir(&dir, |staging| {
+                SIM_CRITIC.iter().try_for_each(|(name, bytes)| std::fs::write(staging.join(name), bytes))?;
+                Ok(())
+            }),
+        };
+        written.map_err(|e| Error::checkpoint(&dir, format!("writing the built-in {self:?} checkpoint: {e:#}")))?;
+        Ok(dir)
+    }
+
+    /// The version it is served under: `demo-<seed>`, `sim-<first 8 bytes of its files' SHA-256>` (hashed once).
+    pub fn version(self) -> String {
+        static SIM_VERSION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+        match self {
+            Builtin::Demo => format!("demo-{DEMO_SEED:x}"),
+            Builtin::Sim => SIM_VERSION
+                .get_or_init(|| {
+                    use sha2::Digest;
+                    let mut hash = sha2::Sha256::new();
+                    SIM_CRITIC.iter().for_each(|(_, bytes)| hash.update(bytes));
+                    let digest = hash.finalize();
+                    format!("sim-{}", digest[..8].iter().map(|b| format!("{b:02x}")).collect::<String>())
+                })
+                .clone(),
         }
     }
 
-    /// The version it is served under: `demo-<seed>`, `sim-<first 8 bytes of its files' SHA-256>`.
-    pub fn version(self) -> String {
-        match self {
-            Builtin::Demo => format!("demo-{DEMO_SEED:x}"),
-            Builtin::Sim => {
-                use sha2::Digest;
-                let mut hash = sha2::Sha256::new();
-                SIM_CRITIC.iter().for_each(|(_, bytes)| hash.update(bytes));
-                let digest = hash.finalize();
-                format!("sim-{}", digest[..8].iter().map(|b| format!("{b:02x}")).collect::<String>())
-            }
-        }
+    /// The built-in checkpoint materialised at `dir`, if it is one.
+    pub fn at(dir: &Path) -> Option<Builtin> {
+        [Builtin::Demo, Builtin::Sim].into_iter().find(|b| b.path() == dir)
     }
 }
 
-/// The built-in demo checkpoint, materialised once under the system temp directory so that it loads
-/// through the same path as any other checkpoint. Concurrent starts agree on one complete copy.
+/// The built-in demo checkpoint's directory ([`Builtin::dir`]).
 pub fn builtin_demo_dir() -> Result<std::path::PathBuf> {
-    let dir = std::env::temp_dir().join(format!("seeq-demo-{}-{DEMO_SEED:x}", env!("CARGO_PKG_VERSION")));
-    if dir.join(CONFIG_FILE).is_file() {
-        return Ok(dir);
-    }
-    let random = RandomCheckpoint::new(Preset::Demo, DEMO_SEED)?;
-    crate::durable::create_dir(&dir, |staging| write_files(staging, &random.contents()))
-        .map_err(|e| Error::checkpoint(&dir, format!("writing the demo checkpoint: {e:#}")))?;
-    Ok(dir)
+    Builtin::Demo.dir()
 }
 
 #[cfg(test)]

@@ -79,10 +79,8 @@ fn activated_version(config: &ServeConfig) -> Option<std::path::PathBuf> {
 /// directory's name, or the hub id.
 pub fn model_version(critic: &LoadedCritic) -> String {
     let source = std::path::Path::new(&critic.files.source);
-    for builtin in [crate::demo::Builtin::Demo, crate::demo::Builtin::Sim] {
-        if builtin.dir().is_ok_and(|dir| dir.as_path() == source) {
-            return builtin.version();
-        }
+    if let Some(builtin) = crate::demo::Builtin::at(source) {
+        return builtin.version();
     }
     match source.file_name().filter(|_| source.is_dir()) {
         Some(name) => name.to_string_lossy().into_owned(),

@@ -10,7 +10,7 @@ use anyhow::{ensure, Result};
 use seeq_sim::{rollout, BasePolicy, Episode, RolloutOptions};
 use serde::Serialize;
 
-use crate::demo::{CAMERA_NAMES, SIM_IMAGE_SIZE};
+use crate::demo::CAMERA_NAMES;
 use crate::train::synthetic::{write_episodes, EpisodeData, SyntheticCandidates, SyntheticSpec};
 
 /// What to record.
@@ -40,11 +40,6 @@ pub fn record(out: &Path, opts: &RecordOptions) -> Result<RecordSummary> {
     let empty = std::fs::read_dir(out).map(|mut d| d.next().is_none()).unwrap_or(true);
     ensure!(empty, "{} is not empty: record into a new directory", out.display());
     let cfg = super::task();
-    ensure!(
-        cfg.image_size == SIM_IMAGE_SIZE,
-        "the sim renders {}px, its critic reads {SIM_IMAGE_SIZE}px",
-        cfg.image_size
-    );
     let policy = BasePolicy::new(&cfg);
     let rollout_opts = RolloutOptions {
         n_candidates: opts.num_candidates,
@@ -52,18 +47,23 @@ pub fn record(out: &Path, opts: &RecordOptions) -> Result<RecordSummary> {
         record_candidates: true,
         ..Default::default()
     };
-    // The recorded robot runs the base policy alone: it executes the first of the N draws at each replan.
-    let episodes: Vec<Episode> =
-        (0..opts.episodes as u64).map(|i| rollout(opts.seed + i, &cfg, &policy, &rollout_opts, |_, _| 0)).collect();
-
+    // The recorded robot runs the base policy alone: it executes the first of the N draws at each replan. Each
+    // episode becomes the writer's data as soon as it ends, its frames moved, not copied.
     let mut tasks = Interner::default();
     let mut subtasks = Interner::default();
-    let data = episodes.iter().map(|ep| episode_data(ep, &mut tasks, &mut subtasks)).collect::<Result<Vec<_>>>()?;
+    let mut successes = 0;
+    let data = (0..opts.episodes as u64)
+        .map(|i| {
+            let episode = rollout(opts.seed + i, &cfg, &policy, &rollout_opts, |_, _| 0);
+            successes += usize::from(episode.success);
+            episode_data(episode, &mut tasks, &mut subtasks)
+        })
+        .collect::<Result<Vec<_>>>()?;
     let spec = SyntheticSpec {
         fps: cfg.fps.round() as u32,
         episode_lengths: data.iter().map(|e| e.states.len()).collect(),
         cameras: CAMERA_NAMES.map(String::from).to_vec(),
-        image_size: SIM_IMAGE_SIZE as u32,
+        image_size: cfg.image_size as u32,
         tasks: tasks.values,
         subtasks: subtasks.values,
         chunks_size: 1000,
@@ -79,8 +79,8 @@ pub fn record(out: &Path, opts: &RecordOptions) -> Result<RecordSummary> {
     };
     write_episodes(out, &spec, &data)?;
     Ok(RecordSummary {
-        episodes: episodes.len(),
-        successes: episodes.iter().filter(|e| e.success).count(),
+        episodes: data.len(),
+        successes,
         frames: data.iter().map(|e| e.states.len()).sum(),
         tasks: spec.tasks.len(),
         subtasks: spec.subtasks.len(),
@@ -105,26 +105,30 @@ impl Interner {
     }
 }
 
-fn episode_data(ep: &Episode, tasks: &mut Interner, subtasks: &mut Interner) -> Result<EpisodeData> {
+fn episode_data(ep: Episode, tasks: &mut Interner, subtasks: &mut Interner) -> Result<EpisodeData> {
     let ids: Vec<usize> = ep.subtasks.iter().map(|s| subtasks.id(s)).collect();
     let last = ep.subtasks.len() - 1;
-    let mut images = vec![Vec::with_capacity(ep.frames.len()); CAMERA_NAMES.len()];
+    let n = ep.frames.len();
+    let mut images = vec![Vec::with_capacity(n); CAMERA_NAMES.len()];
     let mut candidates = Vec::new();
-    for f in &ep.frames {
-        let frame_images = f.images.as_ref().expect("recorded with images");
-        for (camera, image) in images.iter_mut().zip(frame_images) {
-            camera.push(image.data.clone());
-        }
+    let (mut states, mut actions, mut subtask) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for f in ep.frames {
         for chunk in f.candidates.as_ref().expect("recorded with candidates") {
             candidates.extend(super::chunk_deltas(chunk, &f.state)?);
         }
+        for (camera, image) in images.iter_mut().zip(f.images.expect("recorded with images")) {
+            camera.push(image.data);
+        }
+        states.push(f.state.to_vec());
+        actions.push(f.action.to_vec());
+        // A frame's subtask is None only once the task is complete, which ends the episode before the frame.
+        subtask.push(ids[f.subtask.unwrap_or(last)]);
     }
     Ok(EpisodeData {
         task: tasks.id(&ep.instruction),
-        states: ep.frames.iter().map(|f| f.state.to_vec()).collect(),
-        actions: ep.frames.iter().map(|f| f.action.to_vec()).collect(),
-        // A frame's subtask is None only once the task is complete, which ends the episode before the frame.
-        subtask: ep.frames.iter().map(|f| ids[f.subtask.unwrap_or(last)]).collect(),
+        states,
+        actions,
+        subtask,
         images: Some(images),
         candidates: Some(candidates),
         success: ep.success,

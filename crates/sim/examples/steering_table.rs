@@ -10,16 +10,6 @@ use seeq_sim::steer::{argmax, choose_avoid_bad, choose_endpoint, choose_oracle, 
 use seeq_sim::world::{Event, GraspQuality, Rest};
 use seeq_sim::{BasePolicy, Chunk, TaskConfig, World};
 
-/// Wilson score interval, 95%.
-fn wilson(k: usize, n: usize) -> (f64, f64) {
-    let (k, n, z) = (k as f64, n as f64, 1.96f64);
-    let p = k / n;
-    let d = 1.0 + z * z / n;
-    let c = (p + z * z / (2.0 * n)) / d;
-    let h = z * ((p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt()) / d;
-    (c - h, c + h)
-}
-
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let arg = |name: &str, default: u64| {
@@ -124,7 +114,7 @@ fn main() {
             }
         }
         let ms = start.elapsed().as_secs_f64() * 1e3 / seeds as f64;
-        let (lo, hi) = wilson(ok, seeds as usize);
+        let [lo, hi] = seeq_sim::stats::wilson_interval(ok, seeds as usize);
         let rate = ok as f64 / seeds as f64;
         let gain = base_rate.map_or(String::new(), |b: f64| format!("  x{:.2}", rate / b));
         if name != "noiseless script" {

@@ -6,7 +6,7 @@
 //! - [`World::render`]: `base_0_rgb`, `left_wrist_0_rgb`, `right_wrist_0_rgb` as flat-shaded RGB8 images.
 //! - [`BasePolicy`]: proposes H-step chunks from the true state; N draws at one state differ.
 //! - [`rollout`]: the replan-every-H/2 loop with a pluggable chooser, recording frames.
-//! - [`steer`]: the oracle and heuristic choosers.
+//! - [`steer`]: the oracle and heuristic choosers; [`stats`]: the Wilson interval of success tables.
 
 pub mod config;
 pub mod geom;
@@ -14,6 +14,7 @@ pub mod policy;
 pub mod render;
 pub mod rng;
 pub mod rollout;
+pub mod stats;
 pub mod steer;
 pub mod world;
 
