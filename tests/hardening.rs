@@ -107,12 +107,23 @@ async fn overload_is_refused_before_any_preprocessing() {
 /// Case 3: bodies that never end are cut at request_timeout_s, and the streams of one connection are capped.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bodies_that_never_end_are_cut_and_streams_per_connection_are_capped() {
-    let server =
-        TestServer::start(&fixture_checkpoint(), &["--request-timeout-s", "2", "--max-concurrent-streams", "8"], &[])
-            .await;
+    // Long enough that the probe below ends before the server may cut any stream, even on a loaded machine.
+    let request_timeout = Duration::from_secs(4);
+    let server = TestServer::start(
+        &fixture_checkpoint(),
+        &["--request-timeout-s", &request_timeout.as_secs().to_string(), "--max-concurrent-streams", "8"],
+        &[],
+    )
+    .await;
     let before = server.peak_rss_mib();
+    // No stream's deadline can pass before `started + request_timeout`: the server starts each clock after this.
     let started = Instant::now();
     let connection = common::server::raw_connection(server.grpc_port).await;
+    // Until the server's SETTINGS arrive, h2 lets a client open any number of streams: wait for the advertised cap.
+    until("the server's SETTINGS to cap the connection at 8 streams", Duration::from_secs(10), || {
+        connection.current_max_send_streams() == 8
+    })
+    .await;
     let mut calls = Vec::new();
     for _ in 0..8 {
         let mut call = raw_call_on(&mut connection.clone(), server.grpc_port, SCORE, &[]).await;
@@ -124,14 +135,19 @@ async fn bodies_that_never_end_are_cut_and_streams_per_connection_are_capped() {
         call.body.send_data(frame.into(), false).unwrap();
         calls.push(call);
     }
-    // The connection's 8 streams are taken. h2 queues a 9th request without opening it (the server's
-    // SETTINGS allow 8), and makes a 10th on the same handle wait until the 9th is opened, which needs a
-    // stream to end.
-    let mut probe = connection.clone();
-    let _ninth = raw_call_on(&mut probe, server.grpc_port, SCORE, &[]).await;
-    let tenth =
-        tokio::time::timeout(Duration::from_millis(1000), raw_call_on(&mut probe, server.grpc_port, SCORE, &[])).await;
-    assert!(tenth.is_err(), "more than 8 concurrent streams were opened on one connection");
+    // The connection's 8 streams are taken: a 9th call on it, complete and answerable at once, waits unopened
+    // until one of them ends. The probe ends before the first deadline, so no stream may end on time within it.
+    let probe_window = Duration::from_secs(1);
+    let probe_from = started.elapsed();
+    assert!(
+        probe_from + probe_window < request_timeout,
+        "opening 8 streams took {probe_from:?}: too slow to probe the cap before request_timeout_s cuts one"
+    );
+    let mut ninth = raw_call_on(&mut connection.clone(), server.grpc_port, SCORE, &[]).await;
+    ninth.body.send_data(vec![0u8; 5].into(), true).unwrap();
+    let mut ninth_answer = Box::pin(raw_status(ninth.response));
+    let early = tokio::time::timeout(probe_window, &mut ninth_answer).await;
+    assert!(early.is_err(), "a 9th concurrent stream was opened on one connection and answered: {early:?}");
     for call in calls {
         let (code, message) = tokio::time::timeout(Duration::from_secs(20), raw_status(call.response))
             .await
@@ -140,8 +156,12 @@ async fn bodies_that_never_end_are_cut_and_streams_per_connection_are_capped() {
         assert!(message.contains("request_timeout_s"), "{message}");
         drop(call.body);
     }
+    let (code, message) = tokio::time::timeout(Duration::from_secs(20), ninth_answer)
+        .await
+        .expect("the 9th call is opened once a stream ends, and answered");
+    assert_eq!(code, Code::InvalidArgument as i32, "{message}");
     let elapsed = started.elapsed();
-    assert!(elapsed >= Duration::from_secs(2), "cut at the timeout, not before: {elapsed:?}");
+    assert!(elapsed >= request_timeout, "cut at the timeout, not before: {elapsed:?}");
     let after = server.peak_rss_mib();
     println!("8 never-ending 4 MiB bodies: answered after {elapsed:?}, peak RSS {before:.0} -> {after:.0} MiB");
     assert!(after - before < 64.0, "peak RSS grew from {before:.0} to {after:.0} MiB");
