@@ -60,13 +60,16 @@ fn main() {
             .collect(),
     };
     println!(
-        "{:<8} {:>8} {:>9} {:>14} {:>14} {:>16}",
-        "model", "params", "robots", "score (given)", "decode+score", "per robot given"
+        "{:<8} {:>8} {:>9} {:>14} {:>14} {:>18} {:>16}",
+        "model", "params", "robots", "score (given)", "decode+score", "(full LM head)", "per robot given"
     );
     for preset in presets {
         let dir = tempfile::tempdir().unwrap();
         let cfg = write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();
         let loaded = LoadedCritic::load(dir.path().to_str(), &Device::Cpu, Precision::F32).unwrap();
+        // The same weights, decoding through the whole LM head instead of its int8 screen.
+        let mut full_head = loaded.network.clone();
+        full_head.set_greedy_screen(false).unwrap();
         let params = seeq::model::manifest::parameter_count(&cfg) as f64 / 1e6;
         let reps = match (smoke, preset) {
             (true, _) => 1,
@@ -78,13 +81,15 @@ fn main() {
             let decode: Vec<_> = (0..robots).map(|r| input(&loaded, r, false, 8)).collect();
             let t_given = time(reps, || drop(loaded.network.run(&given).unwrap()));
             let t_decode = time(reps, || drop(loaded.network.run(&decode).unwrap()));
+            let t_full_head = time(reps, || drop(full_head.run(&decode).unwrap()));
             println!(
-                "{:<8} {:>7.1}M {:>9} {:>12.1}ms {:>12.1}ms {:>14.1}ms",
+                "{:<8} {:>7.1}M {:>9} {:>12.1}ms {:>12.1}ms {:>16.1}ms {:>14.1}ms",
                 format!("{preset:?}"),
                 params,
                 robots,
                 t_given.as_secs_f64() * 1e3,
                 t_decode.as_secs_f64() * 1e3,
+                t_full_head.as_secs_f64() * 1e3,
                 t_given.as_secs_f64() * 1e3 / robots as f64
             );
         }

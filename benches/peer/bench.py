@@ -25,9 +25,10 @@ the norm stats' q01..q99, all H steps valid):
            subtask: the peer's ids decoded the server's way (skip special tokens, trimmed) must equal the text
            the server returned, and their count the server's seeq_subtask_tokens_decoded_total delta per call.
            Any mismatch: the table is still printed, then the script exits 1.
-  roofline the best f32 GEMM rate torch (MKL) reaches at the same thread count on the model's main shapes:
-           the Gemma MLP over the prefix, the SigLIP MLP over 3 x 256 image tokens, the Gemma MLP over the
-           suffix (N x (H+1) rows); and the decode step's LM-head GEMV (1 x hidden x vocab, memory-bound).
+  roofline the best f32 GEMM rate that torch (MKL) or candle (benches/gemm.rs, the project's own GEMMs)
+           reaches at the same thread count on the model's main shapes: the Gemma MLP over the prefix, the
+           SigLIP MLP over 3 x 256 image tokens, the Gemma MLP over the suffix (N x (H+1) rows); and the
+           decode step's LM-head GEMV (1 x hidden x vocab, memory-bound).
   FLOPs    counted from the checkpoint's config.json and the token counts: 2*m*n*k per matmul, attention's two
            matmuls counted over the keys each query may see (the prefix's ar-mask, each candidate's own
            segment + the prefix); SigLIP with its patch embedding and the projector; decode steps with their
@@ -224,9 +225,11 @@ def in_venv(venv):
 # Step 2-3: the binary and the checkpoint
 # ------------------------------------------------------------------------------------------------------------
 def build_seeq():
-    """`cargo build --locked --release --bin seeq` (the caller holds the machine lock)."""
+    """`cargo build --locked --release --bin seeq`, and the candle GEMM bench of the roofline (the caller holds
+    the machine lock)."""
     t = time.monotonic()
     run_checked(["cargo", "build", "--locked", "--release", "--bin", "seeq"], "build", cwd=REPO)
+    run_checked(["cargo", "bench", "--locked", "--bench", "gemm", "--no-run"], "build", cwd=REPO)
     target = os.environ.get("CARGO_TARGET_DIR", os.path.join(REPO, "target"))
     log(f"build done in {time.monotonic() - t:.0f} s")
     return os.path.join(target, "release", "seeq")
@@ -593,13 +596,21 @@ def gemm_shapes(cfg, tokens):
 
 
 def run_roofline(shapes, work, args):
+    """The best rate of torch's GEMMs and of candle's (the project's own, `cargo bench --bench gemm`) on the
+    same shapes and threads: either library may be the faster on a given CPU."""
     out = os.path.join(work, "roofline.json")
     code = f"import sys; sys.path.insert(0, {HERE!r}); import bench; bench.roofline_worker()"
-    log(f"roofline: {len(shapes)} GEMM shapes, {args.threads} threads")
+    log(f"roofline: {len(shapes)} GEMM shapes, {args.threads} threads, torch")
     run_checked([sys.executable, "-c", code, json.dumps(shapes), str(args.threads), out], "roofline")
     with open(out) as f:
         r = json.load(f)
-    r["best_gflops"] = max(s["gflops"] for s in r["shapes"])
+    candle_out = os.path.join(work, "roofline-candle.json")
+    log("roofline: the same shapes through candle (cargo bench --bench gemm)")
+    run_checked(["cargo", "bench", "--locked", "--bench", "gemm", "--", json.dumps(shapes), candle_out],
+                "roofline (candle)", cwd=REPO, env=dict(os.environ, RAYON_NUM_THREADS=str(args.threads)))
+    with open(candle_out) as f:
+        r["candle_shapes"] = json.load(f)["shapes"]
+    r["best_gflops"] = max(s["gflops"] for s in r["shapes"] + r["candle_shapes"])
     return r
 
 
@@ -717,11 +728,12 @@ def format_report(r):
                      f"{row['project_pct_roofline']:10.1f}% {row['peer_pct_roofline']:10.1f}%")
     lines.append("")
     rf = r["roofline"]
-    lines.append(f"roofline: {rf['best_gflops']:.1f} GFLOP/s (best f32 GEMM, torch {rf['torch']} MKL "
-                 f"{'on' if rf['mkl'] else 'off'}, {rf['threads']} threads); per shape:")
-    for s in rf["shapes"]:
-        lines.append(f"  {s['name']:24s} [{s['m']} x {s['k']}] @ [{s['k']} x {s['n']}]: {s['gflops']:8.2f} GFLOP/s "
-                     f"({s['best_ms']:.3f} ms best of {s['reps']})")
+    lines.append(f"roofline: {rf['best_gflops']:.1f} GFLOP/s (best f32 GEMM of torch {rf['torch']} with MKL "
+                 f"{'on' if rf['mkl'] else 'off'} and of candle, {rf['threads']} threads); per shape, torch / candle:")
+    for s, c in zip(rf["shapes"], rf["candle_shapes"]):
+        lines.append(f"  {s['name']:24s} [{s['m']} x {s['k']}] @ [{s['k']} x {s['n']}]: {s['gflops']:8.2f} / "
+                     f"{c['gflops']:8.2f} GFLOP/s ({s['best_ms']:.3f} / {c['best_ms']:.3f} ms best of {s['reps']} / "
+                     f"{c['reps']})")
     tk = r["tokens"]
     lines.append(f"tokens: prefix (a) {tk['prefix_a']} = {tk['image']} image + {tk['task']} task + "
                  f"{tk['subtask_given']} subtask + 1; prefix (b) {tk['prefix_b']}; decoded {tk['decoded']}"

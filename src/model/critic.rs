@@ -628,8 +628,15 @@ impl Critic {
         self.heads.q_head.forward(&cls_hidden)?.squeeze(D::Minus1)?.to_dtype(DType::F32)?.to_vec1()
     }
 
+    /// Whether greedy decoding reads an int8 screen of the LM head instead of all of it, where that pays (the
+    /// CPU, f32); the tokens are the same either way. For weights that no longer change: see
+    /// [`Gemma::set_greedy_screen`].
+    pub fn set_greedy_screen(&mut self, enabled: bool) -> Result<()> {
+        self.gemma.set_greedy_screen(enabled)
+    }
+
     fn greedy(&self, hidden: &Tensor) -> Result<Vec<u32>> {
-        self.gemma.logits(hidden)?.argmax(D::Minus1)?.to_vec1()
+        self.gemma.greedy_tokens(hidden)
     }
 
     fn layout(&self, cache: &KvCache, rows: &[RowTokens]) -> Result<Layout> {

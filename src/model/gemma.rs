@@ -2,8 +2,11 @@
 //! several suffixes can read at once (transformers' `GemmaModel` semantics, bias-free projections,
 //! GeGLU with tanh-GELU, RMSNorm by (1 + w), rotate-half RoPE, tied LM head).
 
-use candle_core::{DType, IndexOp, Module, Result, Tensor};
+use std::sync::Arc;
+
+use candle_core::{DType, IndexOp, Module, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, VarBuilder};
+use seeq_kernels::Int8Screen;
 
 use super::config::TextConfig;
 use super::ops;
@@ -223,6 +226,8 @@ pub struct Gemma {
     layers: Vec<DecoderLayer>,
     norm: GemmaRmsNorm,
     lm_head: Linear,
+    /// The LM head's int8 screen for greedy decoding, when [`Gemma::set_greedy_screen`] built one.
+    greedy_screen: Option<Arc<Int8Screen>>,
     cfg: TextConfig,
 }
 
@@ -247,7 +252,7 @@ impl Gemma {
             .collect::<Result<Vec<_>>>()?;
         let norm = GemmaRmsNorm::load(vb.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps)?;
         let lm_head = Linear::new(embed_tokens.embeddings().clone(), None);
-        Ok(Self { embed_tokens, layers, norm, lm_head, cfg: cfg.clone() })
+        Ok(Self { embed_tokens, layers, norm, lm_head, greedy_screen: None, cfg: cfg.clone() })
     }
 
     /// Text embeddings, scaled by sqrt(hidden) as Gemma does for text (and only for text).
@@ -259,6 +264,46 @@ impl Gemma {
     /// Logits of the tied LM head for final-normed hidden states [.., hidden].
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         self.lm_head.forward(hidden)
+    }
+
+    /// With `enabled`, builds the int8 screen that greedy decoding then reads instead of the whole LM head (a
+    /// quarter of its bytes, for the same tokens), on the CPU in f32 only: there a decode step is bound by
+    /// reading the head from memory. Costs an int8 copy of the embeddings; the weights must not change
+    /// afterwards (serving only, never a model being trained). Elsewhere, for a table without finite values,
+    /// or with `enabled` false, decoding multiplies the full head.
+    pub fn set_greedy_screen(&mut self, enabled: bool) -> Result<()> {
+        let table = self.embed_tokens.embeddings();
+        self.greedy_screen = match enabled && table.device().is_cpu() && table.dtype() == DType::F32 {
+            true => Int8Screen::from_tensor(table)?.map(Arc::new),
+            false => None,
+        };
+        Ok(())
+    }
+
+    /// The greedy next token for each final-normed hidden state [rows, hidden]: the argmax of its logits. Through
+    /// the screen, only the rows it cannot rule out are multiplied, the same way the full head multiplies them.
+    pub fn greedy_tokens(&self, hidden: &Tensor) -> Result<Vec<u32>> {
+        let Some(screen) = &self.greedy_screen else {
+            return self.logits(hidden)?.argmax(D::Minus1)?.to_vec1();
+        };
+        let queries = hidden.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let table = self.embed_tokens.embeddings();
+        screen
+            .candidates(&queries)
+            .into_iter()
+            .enumerate()
+            .map(|(row, candidates)| {
+                let query = hidden.narrow(0, row, 1)?;
+                let argmax = |logits: Tensor| logits.argmax(D::Minus1)?.squeeze(0)?.to_scalar::<u32>();
+                match candidates {
+                    Some(ids) => {
+                        let rows = table.index_select(&Tensor::new(ids.as_slice(), hidden.device())?, 0)?;
+                        Ok(ids[argmax(query.matmul(&rows.t()?)?)? as usize])
+                    }
+                    None => argmax(self.logits(&query)?),
+                }
+            })
+            .collect()
     }
 
     /// An empty cache for `batch` rows.
@@ -300,5 +345,41 @@ impl Gemma {
 
     pub fn config(&self) -> &TextConfig {
         &self.cfg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+
+    use super::*;
+
+    #[test]
+    fn the_screened_head_decodes_the_tokens_of_the_full_one() {
+        let cfg: TextConfig = serde_json::from_value(serde_json::json!({
+            "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 1, "num_attention_heads": 2,
+            "num_key_value_heads": 1, "head_dim": 32, "vocab_size": 30000
+        }))
+        .unwrap();
+        let varmap = candle_nn::VarMap::new();
+        let mut gemma = Gemma::load(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg).unwrap();
+        // Final-normed states of random activations, and one zero row: that one ties every token, is not
+        // screened, and takes the full product's first maximum.
+        let x = Tensor::randn(0f32, 1.0, (1, 40, 64), &Device::Cpu).unwrap();
+        let hidden = gemma.norm.forward(&x).unwrap().squeeze(0).unwrap();
+        let hidden = Tensor::cat(&[&hidden, &Tensor::zeros((1, 64), DType::F32, &Device::Cpu).unwrap()], 0).unwrap();
+        let full = gemma.greedy_tokens(&hidden).unwrap();
+        gemma.set_greedy_screen(true).unwrap();
+        let screen = gemma.greedy_screen.as_ref().expect("built on the CPU in f32");
+        let candidates = screen.candidates(&hidden.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert!(
+            candidates[..40].iter().all(|c| c.as_ref().is_some_and(|c| c.len() < 300)),
+            "the screen rules rows out"
+        );
+        assert!(candidates[40].is_none());
+        assert_eq!(gemma.greedy_tokens(&hidden).unwrap(), full);
+        assert_eq!(full[40], 0);
+        gemma.set_greedy_screen(false).unwrap();
+        assert!(gemma.greedy_screen.is_none());
     }
 }

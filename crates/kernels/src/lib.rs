@@ -9,6 +9,13 @@
 //! sums run in a different order). The critic (`seeq::model::ops`) uses them on the CPU; other devices keep
 //! candle's ops. GELU and GeGLU have a backward pass (through [`GeluGrad`], GELU's derivative fused with the
 //! incoming gradient), so training runs them too; the softmax has none, and training keeps candle's.
+//!
+//! [`Int8Screen`] is the one kernel that is not elementwise: an int8 pass over the LM head that rules rows out
+//! of a decode step's argmax, so that greedy decoding reads a quarter of the head and stays exact.
+
+mod screen;
+
+pub use screen::Int8Screen;
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
