@@ -145,8 +145,10 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use candle_core::Device;
+    use rand::SeedableRng;
+
+    use super::*;
 
     fn exact_argmax(table: &[f32], cols: usize, query: &[f32]) -> usize {
         let dots: Vec<f64> =
@@ -154,22 +156,10 @@ mod tests {
         (0..dots.len()).fold(0, |best, j| if dots[j] > dots[best] { j } else { best })
     }
 
-    /// Seeded Gaussian values (splitmix64 + Box-Muller), so that every run screens the same tables.
+    /// Seeded Gaussian values, so that every run screens the same tables.
     fn normal(n: usize, std: f32, seed: u64) -> Vec<f32> {
-        let mut state = seed;
-        let mut uniform = || {
-            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        (0..n)
-            .map(|_| {
-                let (u, v) = (uniform().max(1e-300), uniform());
-                ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32 * std
-            })
-            .collect()
+        let normal = rand_distr::Normal::new(0.0, std).unwrap();
+        rand::Rng::sample_iter(rand::rngs::StdRng::seed_from_u64(seed), normal).take(n).collect()
     }
 
     fn tensor(values: &[f32], rows: usize, cols: usize) -> Tensor {
