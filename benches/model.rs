@@ -60,8 +60,8 @@ fn main() {
             .collect(),
     };
     println!(
-        "{:<8} {:>8} {:>9} {:>14} {:>14} {:>18} {:>16}",
-        "model", "params", "robots", "score (given)", "decode+score", "(full LM head)", "per robot given"
+        "{:<8} {:>8} {:>9} {:>14} {:>12} {:>14} {:>18} {:>16}",
+        "model", "params", "robots", "score (given)", "(suffix)", "decode+score", "(full LM head)", "per robot given"
     );
     for preset in presets {
         let dir = tempfile::tempdir().unwrap();
@@ -79,15 +79,21 @@ fn main() {
         for robots in if smoke { vec![1usize] } else { vec![1, 8] } {
             let given: Vec<_> = (0..robots).map(|r| input(&loaded, r, true, 8)).collect();
             let decode: Vec<_> = (0..robots).map(|r| input(&loaded, r, false, 8)).collect();
-            let t_given = time(reps, || drop(loaded.network.run(&given).unwrap()));
+            // The suffix pass of each scoring call, the part that runs the candidates.
+            let mut suffixes = Vec::new();
+            let t_given = time(reps, || {
+                let (_, passes) = loaded.network.run_timed(&given).unwrap();
+                suffixes.push(passes.suffix.expect("every row has candidates").duration());
+            });
             let t_decode = time(reps, || drop(loaded.network.run(&decode).unwrap()));
             let t_full_head = time(reps, || drop(full_head.run(&decode).unwrap()));
             println!(
-                "{:<8} {:>7.1}M {:>9} {:>12.1}ms {:>12.1}ms {:>16.1}ms {:>14.1}ms",
+                "{:<8} {:>7.1}M {:>9} {:>12.1}ms {:>10.1}ms {:>12.1}ms {:>16.1}ms {:>14.1}ms",
                 format!("{preset:?}"),
                 params,
                 robots,
                 t_given.as_secs_f64() * 1e3,
+                median(suffixes).as_secs_f64() * 1e3,
                 t_decode.as_secs_f64() * 1e3,
                 t_full_head.as_secs_f64() * 1e3,
                 t_given.as_secs_f64() * 1e3 / robots as f64

@@ -173,10 +173,28 @@ async fn bodies_that_never_end_are_cut_and_streams_per_connection_are_capped() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn idle_sockets_at_the_descriptor_limit_neither_spin_nor_hang_and_are_closed() {
     let fx = Fixture::load();
-    let server = TestServer::start_with_nofile(&fixture_checkpoint(), &["--idle-timeout-s", "3"], 160).await;
-    // The cap (160 minus the reserve) is below the number of idle sockets: some are shed at once.
+    // The idle timeout leaves room for a loaded machine: the probe of the cap below must come before it.
+    let server = TestServer::start_with_nofile(&fixture_checkpoint(), &["--idle-timeout-s", "6"], 160).await;
+    // The health checks that waited for the server had connections of their own. Until the server has seen them
+    // end, one holds a slot while the idle sockets arrive, and frees it for the new client below (seen on a
+    // loaded machine: that client was served).
+    let connections = |server: &TestServer| {
+        let metric = |name| server.metric(name, &[]);
+        (metric("seeq_connections_open"), metric("seeq_connections_shed_total"))
+    };
+    let started = Instant::now();
+    while connections(&server).0 != 0.0 {
+        assert!(started.elapsed() < Duration::from_secs(10), "health-check connections still open");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // The cap (160 minus the reserve of 64) is below the number of idle sockets: the rest are shed at once.
     let idle: Vec<std::net::TcpStream> =
-        (0..150).filter_map(|_| std::net::TcpStream::connect(("127.0.0.1", server.grpc_port)).ok()).collect();
+        (0..150).map(|_| std::net::TcpStream::connect(("127.0.0.1", server.grpc_port)).unwrap()).collect();
+    let started = Instant::now();
+    while connections(&server) != (96.0, 54.0) {
+        assert!(started.elapsed() < Duration::from_secs(3), "(open, shed) connections: {:?}", connections(&server));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let cpu0 = server.cpu_seconds();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let busy = server.cpu_seconds() - cpu0;
@@ -192,7 +210,12 @@ async fn idle_sockets_at_the_descriptor_limit_neither_spin_nor_hang_and_are_clos
         }
         Err(_) => true,
     };
-    assert!(shed && started.elapsed() < Duration::from_secs(5), "shed after {:?}", started.elapsed());
+    assert!(
+        shed && started.elapsed() < Duration::from_secs(5),
+        "shed after {:?}; (open, shed) connections now {:?}",
+        started.elapsed(),
+        connections(&server)
+    );
     println!("a new client at the connection cap is shed after {:?}", started.elapsed());
     // Idle connections end, and the server takes clients again.
     for mut socket in idle {

@@ -42,7 +42,7 @@ impl ConnectionLimits {
             tracing::warn!(
                 max_connections = self.max_connections,
                 open_files_limit = fds,
-                used = fit,
+                lowered_to = fit,
                 "max_connections lowered to fit the open-files limit (raise it with ulimit -n)"
             );
         }
