@@ -173,32 +173,26 @@ async fn bodies_that_never_end_are_cut_and_streams_per_connection_are_capped() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn idle_sockets_at_the_descriptor_limit_neither_spin_nor_hang_and_are_closed() {
     let fx = Fixture::load();
+    const NOFILE: u64 = 160;
+    const IDLE: u64 = 150;
     // The idle timeout leaves room for a loaded machine: the probe of the cap below must come before it.
-    let server = TestServer::start_with_nofile(&fixture_checkpoint(), &["--idle-timeout-s", "6"], 160).await;
-    // The health checks that waited for the server had connections of their own. Until the server has seen them
-    // end, one holds a slot while the idle sockets arrive, and frees it for the new client below (seen on a
-    // loaded machine: that client was served).
+    let server = TestServer::start_with_nofile(&fixture_checkpoint(), &["--idle-timeout-s", "6"], NOFILE as u32).await;
     let connections = |server: &TestServer| {
         let metric = |name| server.metric(name, &[]);
         (metric("seeq_connections_open"), metric("seeq_connections_shed_total"))
     };
-    let started = Instant::now();
-    while connections(&server).0 != 0.0 {
-        assert!(started.elapsed() < Duration::from_secs(10), "health-check connections still open");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    // The cap (160 minus the reserve of 64) is below the number of idle sockets: the rest are shed at once.
+    // The cap (the limit minus the server's reserve) is below the number of idle sockets: the rest are shed at once.
+    let cap = NOFILE - seeq::server::transport::RESERVED_FDS;
     let idle: Vec<std::net::TcpStream> =
-        (0..150).map(|_| std::net::TcpStream::connect(("127.0.0.1", server.grpc_port)).unwrap()).collect();
-    let started = Instant::now();
-    while connections(&server) != (96.0, 54.0) {
-        assert!(started.elapsed() < Duration::from_secs(3), "(open, shed) connections: {:?}", connections(&server));
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+        (0..IDLE).map(|_| std::net::TcpStream::connect(("127.0.0.1", server.grpc_port)).unwrap()).collect();
+    until("every idle socket to hold a slot or be shed", Duration::from_secs(3), || {
+        connections(&server) == (cap as f64, (IDLE - cap) as f64)
+    })
+    .await;
     let cpu0 = server.cpu_seconds();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let busy = server.cpu_seconds() - cpu0;
-    println!("150 idle sockets at an open-files limit of 160: {busy:.2} CPU-s in 1.5 s");
+    println!("{IDLE} idle sockets at an open-files limit of {NOFILE}: {busy:.2} CPU-s in 1.5 s");
     assert!(busy < 0.5, "the server burned {busy:.2} CPU-s in 1.5 s with idle sockets open");
     // A new client is refused quickly (shed), not left hanging until its deadline.
     let started = Instant::now();

@@ -22,7 +22,7 @@ use super::status::Failure;
 use crate::engine::{Admission, Engine, ServedModel};
 
 /// File descriptors kept free for everything else the process opens (model files, the store, metrics).
-const RESERVED_FDS: u64 = 64;
+pub const RESERVED_FDS: u64 = 64;
 
 /// How connections are accepted and kept.
 #[derive(Debug, Clone)]

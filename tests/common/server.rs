@@ -130,6 +130,10 @@ impl TestServer {
                 return false;
             }
             if self.health().await == Some(ServingStatus::Serving) {
+                // The health checks' connections end on the server's side a little later: a test that counts
+                // connections (or fills the connection cap) starts from none.
+                let closed = || self.metric("seeq_connections_open", &[]) == 0.0;
+                super::until("the health checks' connections to close", Duration::from_secs(10), closed).await;
                 return true;
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
