@@ -1,6 +1,10 @@
 //! What one `score` costs on this machine: the prefix pass, the decode and the batched suffix, for the demo
 //! model and the small (165M) PaliGemma-shaped model with random weights, alone and with 8 robots in a batch.
 //! Prints medians; run with `cargo bench --bench model [-- demo|small|medium|seeq3b ...]`.
+//!
+//! `-- PRESET --decode-batch` prints only the batched decode's gain instead: the decode pass of 8 robots stepping
+//! together against one robot's, from prefixes computed once. `--checkpoint DIR` reads the preset's weights from
+//! DIR (for seeq3b, the 12 GB that `benches/peer/bench.py --work` keeps) instead of writing random ones.
 
 use std::time::{Duration, Instant};
 
@@ -46,12 +50,43 @@ fn input(loaded: &LoadedCritic, robot: usize, subtask: bool, n: usize) -> Critic
     }
 }
 
+/// The preset's critic: from `checkpoint` when given, else random weights written into a temporary directory
+/// (returned, to live as long as the critic). With its parameter count, in millions.
+fn load(preset: Preset, checkpoint: Option<&str>) -> (Option<tempfile::TempDir>, LoadedCritic, f64) {
+    let dir = checkpoint.is_none().then(|| tempfile::tempdir().unwrap());
+    if let Some(dir) = &dir {
+        write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();
+    }
+    let path = checkpoint.map(str::to_string).unwrap_or_else(|| dir.as_ref().unwrap().path().display().to_string());
+    let loaded = LoadedCritic::load(Some(&path), &Device::Cpu, Precision::F32).unwrap();
+    let params = seeq::model::manifest::parameter_count(&loaded.config) as f64 / 1e6;
+    (dir, loaded, params)
+}
+
+/// The decode pass alone, for one robot and for 8 stepping together, each from prefixes computed once.
+fn time_decode_batch(loaded: &LoadedCritic, reps: usize) -> (Duration, Duration) {
+    let prefix = |robots: usize| {
+        let inputs: Vec<_> = (0..robots).map(|r| input(loaded, r, false, 8)).collect();
+        loaded.network.prefill(&inputs).unwrap()
+    };
+    let (one, eight) = (prefix(1), prefix(8));
+    let decode = |prefix: &seeq::model::Prefix| loaded.network.decode(&mut prefix.clone()).unwrap();
+    (time(reps, || decode(&one)), time(reps, || decode(&eight)))
+}
+
 fn main() {
     seeq::allocator::tune();
     // `cargo bench` passes --bench; `cargo test --all-targets` runs this binary without it: then it is a
     // one-shot smoke run of the demo model, so the benchmark code is exercised without costing CI time.
     let smoke = !std::env::args().any(|a| a == "--bench");
-    let presets: Vec<Preset> = match std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect::<Vec<_>>() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let checkpoint = args.iter().position(|a| a == "--checkpoint").map(|i| args[i + 1].clone());
+    let decode_batch = args.iter().any(|a| a == "--decode-batch");
+    let names: Vec<&String> = (0..args.len())
+        .filter(|&i| !args[i].starts_with('-') && (i == 0 || args[i - 1] != "--checkpoint"))
+        .map(|i| &args[i])
+        .collect();
+    let presets: Vec<Preset> = match names {
         _ if smoke => vec![Preset::Demo],
         names if names.is_empty() => vec![Preset::Demo, Preset::Small],
         names => names
@@ -59,18 +94,39 @@ fn main() {
             .map(|n| <Preset as clap::ValueEnum>::from_str(n, true).expect("demo|small|medium|seeq3b"))
             .collect(),
     };
+    if decode_batch || smoke {
+        println!("{:<8} {:>8} {:>22} {:>22} {:>10}", "model", "params", "decode 1 robot", "decode 8 robots", "gain");
+    }
+    for &preset in &presets {
+        if decode_batch || smoke {
+            let (_dir, loaded, params) = load(preset, checkpoint.as_deref());
+            let (one, eight) = time_decode_batch(&loaded, if smoke { 1 } else { 3 });
+            println!(
+                "{:<8} {:>7.1}M {:>20.1}ms {:>20.1}ms {:>9.2}x",
+                format!("{preset:?}"),
+                params,
+                one.as_secs_f64() * 1e3,
+                eight.as_secs_f64() * 1e3,
+                8.0 * one.as_secs_f64() / eight.as_secs_f64()
+            );
+        }
+    }
+    if decode_batch {
+        println!(
+            "(the decode pass of 16 greedy tokens per robot, from prefixes computed once; gain: 8 robots one after"
+        );
+        println!(" another against the 8 stepping together; medians)");
+        return;
+    }
     println!(
         "{:<8} {:>8} {:>9} {:>14} {:>12} {:>14} {:>18} {:>16}",
         "model", "params", "robots", "score (given)", "(suffix)", "decode+score", "(full LM head)", "per robot given"
     );
     for preset in presets {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = write_random_checkpoint(dir.path(), preset, DEMO_SEED).unwrap();
-        let loaded = LoadedCritic::load(dir.path().to_str(), &Device::Cpu, Precision::F32).unwrap();
+        let (_dir, loaded, params) = load(preset, checkpoint.as_deref());
         // The same weights, decoding through the whole LM head instead of its int8 screen.
         let mut full_head = loaded.network.clone();
         full_head.set_greedy_screen(false).unwrap();
-        let params = seeq::model::manifest::parameter_count(&cfg) as f64 / 1e6;
         let reps = match (smoke, preset) {
             (true, _) => 1,
             (false, Preset::Demo) => 9,

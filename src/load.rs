@@ -9,7 +9,7 @@ use std::str::FromStr;
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
-use crate::model::{CheckpointConfig, CheckpointFiles, Critic, TensorPrefixes};
+use crate::model::{CheckpointConfig, CheckpointFiles, Critic, TensorPrefixes, Weights};
 use crate::preprocess::Preprocessor;
 
 /// A resolved checkpoint with its config and preprocessor, weights not yet read.
@@ -153,7 +153,7 @@ impl LoadedCritic {
         let vb = files.var_builder(precision.into(), device)?;
         let prefixes = TensorPrefixes::detect(|name| vb.contains_tensor(name))
             .map_err(|m| Error::checkpoint(&files.weights[0], m))?;
-        let mut network = Critic::load(vb, &prefixes, &config, preprocessor.prompt().special_tokens())
+        let mut network = Critic::load(vb, &prefixes, &config, preprocessor.prompt().special_tokens(), Weights::Fixed)
             .map_err(|e| Error::checkpoint(&files.weights[0], format!("weights do not match config.json: {e}")))?;
         // A loaded checkpoint's weights never change: greedy decoding may read the head's int8 screen.
         network.set_greedy_screen(true)?;

@@ -67,6 +67,37 @@ fn td_targets_are_the_discounted_boundary_reward_or_the_best_candidate_under_the
     }
 }
 
+/// The target network that the TD targets come from scores with the weights its moving average gave it: the
+/// Q-values of the checkpoint it saves, loaded as the server loads one. (Its RMSNorms once formed (1 + w) when the
+/// network was built and kept the initial norm weights from then on.)
+#[test]
+fn the_target_network_scores_with_the_weights_its_moving_average_gave_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path(), 30);
+    let cfg = TrainConfig { lr: 1e-2, lr_end: 1e-2, ema_tau: 1.0, ..config(&root, &dir.path().join("run")) };
+    let mut trainer = Trainer::new(cfg).unwrap();
+    let before = seeq::load::LoadedCritic::load(
+        common::fixture_checkpoint().to_str(),
+        &candle_core::Device::Cpu,
+        seeq::load::Precision::F32,
+    )
+    .unwrap();
+    for _ in 0..2 {
+        trainer.train_step().unwrap();
+    }
+    let (_, saved) = trainer.save_checkpoint().unwrap();
+    let after =
+        seeq::load::LoadedCritic::load(saved.to_str(), &candle_core::Device::Cpu, seeq::load::Precision::F32).unwrap();
+    let cached = trainer.dataset().candidates(0).unwrap().unwrap();
+    let input = trainer.critic_input(0, 0, cached.frame(0), cached.num_candidates, 8).unwrap();
+    let q =
+        |critic: &seeq::model::Critic| critic.run(std::slice::from_ref(&input)).unwrap().remove(0).q_values.unwrap();
+    let (target, saved, initial) = (q(trainer.target()), q(&after.network), q(&before.network));
+    let gap = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(gap(&saved, &initial) > 1e-3, "two steps at lr 1e-2 moved the target: {saved:?} vs {initial:?}");
+    assert!(gap(&target, &saved) < 1e-5, "the target network {target:?} scores as its saved weights {saved:?}");
+}
+
 #[test]
 fn a_short_run_lowers_both_the_td_and_the_next_token_loss() {
     let dir = tempfile::tempdir().unwrap();

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Var};
 use candle_nn::VarBuilder;
 use common::{max_abs_diff, Fixture};
-use seeq::model::{Critic, TensorPrefixes};
+use seeq::model::{Critic, TensorPrefixes, Weights};
 
 fn trainable_critic(fx: &Fixture) -> (Critic, Vec<(String, Var)>) {
     let mut map = HashMap::new();
@@ -26,6 +26,7 @@ fn trainable_critic(fx: &Fixture) -> (Critic, Vec<(String, Var)>) {
         &prefixes,
         &fx.critic.config,
         fx.critic.network.special_tokens(),
+        Weights::Live,
     )
     .unwrap();
     (critic, vars)
@@ -77,7 +78,7 @@ fn the_subtask_blind_ablation_scores_as_if_the_subtask_were_absent() {
     cfg.seeq.subtask_conditioning = false;
     let vb = fx.critic.files.var_builder(DType::F32, &Device::Cpu).unwrap();
     let prefixes = TensorPrefixes::detect(|n| vb.contains_tensor(n)).unwrap();
-    let blind = Critic::load(vb, &prefixes, &cfg, fx.critic.network.special_tokens()).unwrap();
+    let blind = Critic::load(vb, &prefixes, &cfg, fx.critic.network.special_tokens(), Weights::Fixed).unwrap();
     let (name, case) = fx.cases.iter().find(|(_, c)| c.subtask.is_some()).unwrap();
     let a = fx.input(name, case, Some("reach the cup"));
     let b = fx.input(name, case, Some("something else entirely"));

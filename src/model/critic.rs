@@ -5,11 +5,12 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 use super::config::CheckpointConfig;
 use super::gemma::{Gemma, KvCache};
 use super::layout::{Layout, RowTokens, Token};
+use super::ops::{self, Linear, Weights};
 use super::siglip::VisionTower;
 
 /// Token ids the critic itself needs (the tokenizer lives in `preprocess`).
@@ -106,6 +107,7 @@ impl PassBatching {
 
 /// The state after the prefix pass: the KV cache of every row and, for rows whose subtask is still to be
 /// decoded, the hidden state that predicts its first token.
+#[derive(Debug, Clone)]
 pub struct Prefix {
     cache: KvCache,
     hidden: Tensor,
@@ -230,22 +232,28 @@ impl TensorPrefixes {
 }
 
 impl Critic {
-    /// Builds the critic from a VarBuilder over the checkpoint's tensors.
+    /// Builds the critic from a VarBuilder over the checkpoint's tensors, which are `weights`.
     pub fn load(
         vb: VarBuilder,
         prefixes: &TensorPrefixes,
         cfg: &CheckpointConfig,
         tokens: SpecialTokens,
+        weights: Weights,
     ) -> Result<Self> {
         let hidden = cfg.hidden_size();
-        let vision =
-            VisionTower::load(vb.pp(&prefixes.vision), vb.pp(&prefixes.projector), &cfg.vision_config, hidden)?;
-        let gemma = Gemma::load(vb.pp(&prefixes.text), &cfg.text_config)?;
+        let vision = VisionTower::load(
+            vb.pp(&prefixes.vision),
+            vb.pp(&prefixes.projector),
+            &cfg.vision_config,
+            hidden,
+            weights,
+        )?;
+        let gemma = Gemma::load(vb.pp(&prefixes.text), &cfg.text_config, weights)?;
         let hv = vb.pp("seeq");
         let heads = Heads {
-            action_proj: candle_nn::linear(cfg.seeq.action_dim, hidden, hv.pp("action_proj"))?,
+            action_proj: ops::linear(cfg.seeq.action_dim, hidden, true, hv.pp("action_proj"), weights)?,
             value_token: hv.get(hidden, "value_token")?,
-            q_head: candle_nn::linear(hidden, 1, hv.pp("q_head"))?,
+            q_head: ops::linear(hidden, 1, true, hv.pp("q_head"), weights)?,
         };
         let device = vb.device().clone();
         let pass_batching = PassBatching::for_device(&device);

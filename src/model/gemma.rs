@@ -5,14 +5,14 @@
 use std::sync::Arc;
 
 use candle_core::{DType, IndexOp, Module, Result, Tensor, D};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 use seeq_kernels::Int8Screen;
 
 use super::config::TextConfig;
-use super::ops;
+use super::ops::{self, Linear, Weights};
 
-/// Gemma RMSNorm: x / rms(x) * (1 + w). For inference the (1 + w) is formed once at load; a trainable
-/// weight changes under the optimizer, so it is shifted on every pass instead.
+/// Gemma RMSNorm: x / rms(x) * (1 + w). For [`Weights::Fixed`] the (1 + w) is formed once at load; a live
+/// weight changes in place (the optimizer, the target's moving average), so it is shifted on every pass instead.
 #[derive(Debug, Clone)]
 pub struct GemmaRmsNorm {
     weight: Tensor,
@@ -21,9 +21,12 @@ pub struct GemmaRmsNorm {
 }
 
 impl GemmaRmsNorm {
-    pub fn load(vb: VarBuilder, size: usize, eps: f64) -> Result<Self> {
+    pub fn load(vb: VarBuilder, size: usize, eps: f64, weights: Weights) -> Result<Self> {
         let weight = vb.get(size, "weight")?;
-        let shifted = if weight.track_op() { None } else { Some((&weight + 1.0)?) };
+        let shifted = match weights {
+            Weights::Fixed => Some((&weight + 1.0)?),
+            Weights::Live => None,
+        };
         Ok(Self { weight, shifted, eps })
     }
 }
@@ -45,12 +48,12 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+    fn load(vb: VarBuilder, cfg: &TextConfig, weights: Weights) -> Result<Self> {
         let (h, m) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Self {
-            gate_proj: candle_nn::linear_no_bias(h, m, vb.pp("gate_proj"))?,
-            up_proj: candle_nn::linear_no_bias(h, m, vb.pp("up_proj"))?,
-            down_proj: candle_nn::linear_no_bias(m, h, vb.pp("down_proj"))?,
+            gate_proj: ops::linear(h, m, false, vb.pp("gate_proj"), weights)?,
+            up_proj: ops::linear(h, m, false, vb.pp("up_proj"), weights)?,
+            down_proj: ops::linear(m, h, false, vb.pp("down_proj"), weights)?,
         })
     }
 }
@@ -74,14 +77,14 @@ struct Attention {
 }
 
 impl Attention {
-    fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+    fn load(vb: VarBuilder, cfg: &TextConfig, weights: Weights) -> Result<Self> {
         let (h, hd) = (cfg.hidden_size, cfg.head_dim);
         let (heads, kv_heads) = (cfg.num_attention_heads, cfg.num_key_value_heads);
         Ok(Self {
-            q_proj: candle_nn::linear_no_bias(h, heads * hd, vb.pp("q_proj"))?,
-            k_proj: candle_nn::linear_no_bias(h, kv_heads * hd, vb.pp("k_proj"))?,
-            v_proj: candle_nn::linear_no_bias(h, kv_heads * hd, vb.pp("v_proj"))?,
-            o_proj: candle_nn::linear_no_bias(heads * hd, h, vb.pp("o_proj"))?,
+            q_proj: ops::linear(h, heads * hd, false, vb.pp("q_proj"), weights)?,
+            k_proj: ops::linear(h, kv_heads * hd, false, vb.pp("k_proj"), weights)?,
+            v_proj: ops::linear(h, kv_heads * hd, false, vb.pp("v_proj"), weights)?,
+            o_proj: ops::linear(heads * hd, h, false, vb.pp("o_proj"), weights)?,
             heads,
             kv_heads,
             head_dim: hd,
@@ -225,7 +228,7 @@ pub struct Gemma {
     embed_tokens: Embedding,
     layers: Vec<DecoderLayer>,
     norm: GemmaRmsNorm,
-    lm_head: Linear,
+    lm_head: candle_nn::Linear,
     /// The LM head's int8 screen for greedy decoding, when [`Gemma::set_greedy_screen`] built one.
     greedy_screen: Option<Arc<Int8Screen>>,
     cfg: TextConfig,
@@ -233,25 +236,31 @@ pub struct Gemma {
 
 impl Gemma {
     /// `vb` points at the decoder root (the one holding `embed_tokens`, `layers`, `norm`).
-    pub fn load(vb: VarBuilder, cfg: &TextConfig) -> Result<Self> {
+    pub fn load(vb: VarBuilder, cfg: &TextConfig, weights: Weights) -> Result<Self> {
         let embed_tokens = candle_nn::embedding(cfg.vocab_size, cfg.hidden_size, vb.pp("embed_tokens"))?;
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| {
                 let vb = vb.pp(format!("layers.{i}"));
                 Ok(DecoderLayer {
-                    input_layernorm: GemmaRmsNorm::load(vb.pp("input_layernorm"), cfg.hidden_size, cfg.rms_norm_eps)?,
-                    self_attn: Attention::load(vb.pp("self_attn"), cfg)?,
+                    input_layernorm: GemmaRmsNorm::load(
+                        vb.pp("input_layernorm"),
+                        cfg.hidden_size,
+                        cfg.rms_norm_eps,
+                        weights,
+                    )?,
+                    self_attn: Attention::load(vb.pp("self_attn"), cfg, weights)?,
                     post_attention_layernorm: GemmaRmsNorm::load(
                         vb.pp("post_attention_layernorm"),
                         cfg.hidden_size,
                         cfg.rms_norm_eps,
+                        weights,
                     )?,
-                    mlp: Mlp::load(vb.pp("mlp"), cfg)?,
+                    mlp: Mlp::load(vb.pp("mlp"), cfg, weights)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let norm = GemmaRmsNorm::load(vb.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps)?;
-        let lm_head = Linear::new(embed_tokens.embeddings().clone(), None);
+        let norm = GemmaRmsNorm::load(vb.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps, weights)?;
+        let lm_head = candle_nn::Linear::new(embed_tokens.embeddings().clone(), None);
         Ok(Self { embed_tokens, layers, norm, lm_head, greedy_screen: None, cfg: cfg.clone() })
     }
 
@@ -324,10 +333,7 @@ impl Gemma {
         new_valid: &[Vec<bool>],
     ) -> Result<(Tensor, KvCache)> {
         let rope = ops::rope_tables(positions, self.cfg.head_dim, self.cfg.rope_theta(), embeds.dtype())?;
-        // Expanded over heads once per pass: a contiguous add in each layer is several times faster than a
-        // broadcast one.
-        let (b, _, t, l) = mask.dims4()?;
-        let mask = mask.to_dtype(DType::F32)?.broadcast_as((b, self.cfg.num_attention_heads, t, l))?.contiguous()?;
+        let mask = ops::attention_mask(mask, self.cfg.num_attention_heads, embeds)?;
         let mut x = embeds.clone();
         let mut layers = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {
@@ -362,7 +368,8 @@ mod tests {
         }))
         .unwrap();
         let varmap = candle_nn::VarMap::new();
-        let mut gemma = Gemma::load(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg).unwrap();
+        let mut gemma =
+            Gemma::load(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg, Weights::Fixed).unwrap();
         // Final-normed states of random activations, and one zero row: that one ties every token, is not
         // screened, and takes the full product's first maximum.
         let x = Tensor::randn(0f32, 1.0, (1, 40, 64), &Device::Cpu).unwrap();

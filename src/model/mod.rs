@@ -10,6 +10,8 @@ pub mod manifest;
 mod ops;
 pub mod siglip;
 
+pub use ops::Weights;
+
 pub use checkpoint::CheckpointFiles;
 pub use config::{CheckpointConfig, SeeqConfig, TextConfig, VisionConfig};
 pub use critic::{

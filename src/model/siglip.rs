@@ -1,10 +1,10 @@
 //! SigLIP vision tower (no pooling head) and the PaliGemma projector.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::config::VisionConfig;
-use super::ops;
+use super::ops::{self, Linear, Weights};
 
 #[derive(Debug, Clone)]
 struct LayerNorm {
@@ -36,13 +36,13 @@ struct Attention {
 }
 
 impl Attention {
-    fn load(vb: VarBuilder, cfg: &VisionConfig) -> Result<Self> {
+    fn load(vb: VarBuilder, cfg: &VisionConfig, weights: Weights) -> Result<Self> {
         let h = cfg.hidden_size;
         Ok(Self {
-            q_proj: candle_nn::linear(h, h, vb.pp("q_proj"))?,
-            k_proj: candle_nn::linear(h, h, vb.pp("k_proj"))?,
-            v_proj: candle_nn::linear(h, h, vb.pp("v_proj"))?,
-            out_proj: candle_nn::linear(h, h, vb.pp("out_proj"))?,
+            q_proj: ops::linear(h, h, true, vb.pp("q_proj"), weights)?,
+            k_proj: ops::linear(h, h, true, vb.pp("k_proj"), weights)?,
+            v_proj: ops::linear(h, h, true, vb.pp("v_proj"), weights)?,
+            out_proj: ops::linear(h, h, true, vb.pp("out_proj"), weights)?,
             heads: cfg.num_attention_heads,
             head_dim: h / cfg.num_attention_heads,
         })
@@ -92,7 +92,13 @@ pub struct VisionTower {
 impl VisionTower {
     /// `vb` points at the SigLIP root (holding `embeddings`, `encoder`, `post_layernorm`); `projector_vb` at
     /// the projector's `linear`.
-    pub fn load(vb: VarBuilder, projector_vb: VarBuilder, cfg: &VisionConfig, out_dim: usize) -> Result<Self> {
+    pub fn load(
+        vb: VarBuilder,
+        projector_vb: VarBuilder,
+        cfg: &VisionConfig,
+        out_dim: usize,
+        weights: Weights,
+    ) -> Result<Self> {
         let h = cfg.hidden_size;
         let conv_cfg = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
         let patch_embedding =
@@ -104,10 +110,10 @@ impl VisionTower {
                 let vb = vb.pp(format!("encoder.layers.{i}"));
                 Ok(EncoderLayer {
                     layer_norm1: ln("layer_norm1", &vb)?,
-                    self_attn: Attention::load(vb.pp("self_attn"), cfg)?,
+                    self_attn: Attention::load(vb.pp("self_attn"), cfg, weights)?,
                     layer_norm2: ln("layer_norm2", &vb)?,
-                    fc1: candle_nn::linear(h, cfg.intermediate_size, vb.pp("mlp.fc1"))?,
-                    fc2: candle_nn::linear(cfg.intermediate_size, h, vb.pp("mlp.fc2"))?,
+                    fc1: ops::linear(h, cfg.intermediate_size, true, vb.pp("mlp.fc1"), weights)?,
+                    fc2: ops::linear(cfg.intermediate_size, h, true, vb.pp("mlp.fc2"), weights)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -116,7 +122,7 @@ impl VisionTower {
             position_embedding,
             layers,
             post_layernorm: ln("post_layernorm", &vb)?,
-            projector: candle_nn::linear(h, out_dim, projector_vb)?,
+            projector: ops::linear(h, out_dim, true, projector_vb, weights)?,
             cfg: cfg.clone(),
         })
     }

@@ -24,7 +24,7 @@ pub use super::run_log::StepStats;
 use crate::load::CheckpointSource;
 use crate::model::checkpoint::write::{write_files, CheckpointContents};
 use crate::model::config::TrainedFrom;
-use crate::model::{CheckpointConfig, Critic, CriticInput, TensorPrefixes};
+use crate::model::{CheckpointConfig, Critic, CriticInput, TensorPrefixes, Weights};
 use crate::preprocess::{Preprocessor, RawCandidates, RawObservation};
 
 /// What one micro-batch's forward and backward pass gave: its gradients, its share of the losses, and the
@@ -251,10 +251,16 @@ impl Trainer {
         online_vars.sort_by(|a, b| a.0.cmp(&b.0));
         target_vars.sort_by(|a, b| a.0.cmp(&b.0));
         let tokens = source.preprocessor.prompt().special_tokens();
-        let online =
-            Critic::load(VarBuilder::from_tensors(online_map, DType::F32, &device), &prefixes, &model_cfg, tokens)?;
-        let target =
-            Critic::load(VarBuilder::from_tensors(target_map, DType::F32, &device), &prefixes, &model_cfg, tokens)?;
+        let network = |map| {
+            Critic::load(
+                VarBuilder::from_tensors(map, DType::F32, &device),
+                &prefixes,
+                &model_cfg,
+                tokens,
+                Weights::Live,
+            )
+        };
+        let (online, target) = (network(online_map)?, network(target_map)?);
         let params = AdamWParams { weight_decay: cfg.weight_decay, ..Default::default() };
         let opt = AdamW::new(online_vars.clone(), params)?;
         let schedule = CosineSchedule { peak: cfg.lr, end: cfg.lr_end, warmup: cfg.warmup_steps, total: cfg.steps };

@@ -10,11 +10,17 @@
 //! candle's ops. GELU and GeGLU have a backward pass (through [`GeluGrad`], GELU's derivative fused with the
 //! incoming gradient), so training runs them too; the softmax has none, and training keeps candle's.
 //!
-//! [`Int8Screen`] is the one kernel that is not elementwise: an int8 pass over the LM head that rules rows out
-//! of a decode step's argmax, so that greedy decoding reads a quarter of the head and stays exact.
+//! Three kernels are not elementwise: [`TiledAttention`], the attention with each tile of scores kept in cache
+//! (f32 inference); [`Gemv`], a single row times a weight in one parallel pass over it (a decode step); and
+//! [`Int8Screen`], an int8 pass over the LM head that rules rows out of a decode step's argmax, so that greedy
+//! decoding reads a quarter of the head and stays exact.
 
+mod attention;
+mod gemv;
 mod screen;
 
+pub use attention::TiledAttention;
+pub use gemv::Gemv;
 pub use screen::Int8Screen;
 
 use candle_core::backend::BackendStorage;
@@ -46,7 +52,11 @@ fn exp(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5;
     let e_r = p * r * r + r + 1.0;
-    let two_n = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from n's bits: adding 1.5 * 2^23 puts the integer n (|n| <= 128) in the low mantissa bits. Integer
+    // arithmetic on bits vectorizes; `n as i32`, which must saturate and map NaN to 0, does not.
+    const SHIFTER: f32 = 12_582_912.0;
+    let n_int = (n + SHIFTER).to_bits().wrapping_sub(SHIFTER.to_bits());
+    let two_n = f32::from_bits(n_int.wrapping_add(127) << 23);
     if x < LOW {
         0.0
     } else if x > HIGH {
@@ -96,53 +106,51 @@ fn gelu_mul_slice(gate: &[f32], up: &[f32], out: &mut [f32]) {
 /// Lanes of the reductions below: independent accumulators, so that they vectorize without reassociating.
 const LANES: usize = 16;
 
-#[inline(always)]
-fn max_of(x: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let tail = chunks.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a = a.max(v);
-        }
-    }
-    acc.iter().fold(tail, |m, &v| m.max(v))
-}
-
-#[inline(always)]
-fn sum_of(x: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-/// softmax(scale * scores + mask) of one row, into `out`.
+/// softmax(scale * scores + mask) of one row of scores, in place, in three passes: scale, mask and the maximum;
+/// the exponentials and their sum; the normalization.
 #[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma", "aarch64+neon"))]
-fn softmax_row(scores: &[f32], mask: Option<&[f32]>, scale: f32, out: &mut [f32]) {
+fn softmax_row(row: &mut [f32], mask: Option<&[f32]>, scale: f32) {
+    let mut lane_max = [f32::NEG_INFINITY; LANES];
+    let full = row.len() / LANES * LANES;
     match mask {
         Some(mask) => {
-            for ((o, &s), &m) in out.iter_mut().zip(scores).zip(mask) {
-                *o = s * scale + m;
+            for (chunk, mask) in row[..full].chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
+                for ((o, &m), max) in chunk.iter_mut().zip(mask).zip(lane_max.iter_mut()) {
+                    *o = *o * scale + m;
+                    *max = max.max(*o);
+                }
+            }
+            for (o, &m) in row[full..].iter_mut().zip(&mask[full..]) {
+                *o = *o * scale + m;
             }
         }
         None => {
-            for (o, &s) in out.iter_mut().zip(scores) {
-                *o = s * scale;
+            for chunk in row[..full].chunks_exact_mut(LANES) {
+                for (o, max) in chunk.iter_mut().zip(lane_max.iter_mut()) {
+                    *o *= scale;
+                    *max = max.max(*o);
+                }
+            }
+            for o in row[full..].iter_mut() {
+                *o *= scale;
             }
         }
     }
-    let max = max_of(out);
-    for o in out.iter_mut() {
-        *o = exp(*o - max);
+    let max = row[full..].iter().chain(&lane_max).fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let mut lane_sum = [0.0f32; LANES];
+    for chunk in row[..full].chunks_exact_mut(LANES) {
+        for (o, sum) in chunk.iter_mut().zip(lane_sum.iter_mut()) {
+            *o = exp(*o - max);
+            *sum += *o;
+        }
     }
-    let inv = 1.0 / sum_of(out);
-    for o in out.iter_mut() {
+    let mut sum = 0.0;
+    for o in row[full..].iter_mut() {
+        *o = exp(*o - max);
+        sum += *o;
+    }
+    let inv = 1.0 / (lane_sum.iter().sum::<f32>() + sum);
+    for o in row.iter_mut() {
         *o *= inv;
     }
 }
@@ -307,9 +315,10 @@ impl ScaledSoftmax {
         let mut out = vec![0.0f32; scores.len()];
         out.par_chunks_mut(rows_per_task * row).enumerate().for_each(|(i, out)| {
             let start = i * rows_per_task * row;
+            out.copy_from_slice(&scores[start..start + out.len()]);
             for (j, out) in out.chunks_mut(row).enumerate() {
                 let at = start + j * row;
-                softmax_row(&scores[at..at + row], mask.map(|m| &m[at..at + row]), self.scale, out);
+                softmax_row(out, mask.map(|m| &m[at..at + row]), self.scale);
             }
         });
         Ok((CpuStorage::F32(out), shape))
