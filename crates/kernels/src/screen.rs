@@ -70,35 +70,52 @@ impl Int8Screen {
         let cols = self.cols;
         let n = queries.len() / cols;
         assert_eq!(n * cols, queries.len(), "queries are rows of {cols}");
-        let mut approx = vec![0f32; self.rows() * n];
-        approx.par_chunks_mut(BLOCK_ROWS * n).enumerate().for_each(|(block, out)| {
-            let start = block * BLOCK_ROWS;
-            let rows = out.len() / n;
-            screen_block(
-                &self.values[start * cols..(start + rows) * cols],
-                &self.scales[start..start + rows],
-                queries,
-                cols,
-                out,
-            );
-        });
         // |q s - w| <= s / 2 per weight, so |approx - exact| <= s ||h||_1 / 2 in exact arithmetic; the rest of
         // the slack covers the rounding of both sums (each within cols * eps of its sum of magnitudes, which is
         // at most 127 s ||h||_1).
         let slack = 0.5 + 2.0 * 127.0 * cols as f32 * f32::EPSILON;
-        queries
-            .chunks_exact(cols)
+        let l1: Vec<f32> = queries.chunks_exact(cols).map(|query| query.iter().map(|v| v.abs()).sum()).collect();
+        let margin = |j: usize, k: usize| self.scales[j] * l1[k] * slack;
+        let mut approx = vec![0f32; self.rows() * n];
+        // Per block of rows and per query, the best lower and the best upper bound of the block's rows: the floor
+        // is the best lower bound of all, and a block whose best upper bound is under it holds no candidate.
+        let bounds: Vec<Vec<(f32, f32)>> = approx
+            .par_chunks_mut(BLOCK_ROWS * n)
             .enumerate()
-            .map(|(k, query)| {
-                let l1: f32 = query.iter().map(|v| v.abs()).sum();
-                if !l1.is_finite() {
+            .map(|(block, out)| {
+                let start = block * BLOCK_ROWS;
+                let rows = out.len() / n;
+                screen_block(
+                    &self.values[start * cols..(start + rows) * cols],
+                    &self.scales[start..start + rows],
+                    queries,
+                    cols,
+                    out,
+                );
+                (0..n)
+                    .map(|k| {
+                        (0..rows).fold((f32::NEG_INFINITY, f32::NEG_INFINITY), |(low, high), j| {
+                            let (at, margin) = (out[j * n + k], margin(start + j, k));
+                            (low.max(at - margin), high.max(at + margin))
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        (0..n)
+            .map(|k| {
+                if !l1[k].is_finite() {
                     return None;
                 }
-                let at = |j: usize| approx[j * n + k];
-                let margin = |j: usize| self.scales[j] * l1 * slack;
-                let floor = (0..self.rows()).map(|j| at(j) - margin(j)).fold(f32::NEG_INFINITY, f32::max);
-                let picked: Vec<u32> =
-                    (0..self.rows()).filter(|&j| at(j) + margin(j) >= floor).map(|j| j as u32).collect();
+                let floor = bounds.iter().map(|b| b[k].0).fold(f32::NEG_INFINITY, f32::max);
+                let picked: Vec<u32> = bounds
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, b)| b[k].1 >= floor)
+                    .flat_map(|(block, _)| block * BLOCK_ROWS..((block + 1) * BLOCK_ROWS).min(self.rows()))
+                    .filter(|&j| approx[j * n + k] + margin(j, k) >= floor)
+                    .map(|j| j as u32)
+                    .collect();
                 (picked.len() <= self.rows() / 4).then_some(picked)
             })
             .collect()
