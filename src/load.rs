@@ -153,10 +153,8 @@ impl LoadedCritic {
         let vb = files.var_builder(precision.into(), device)?;
         let prefixes = TensorPrefixes::detect(|name| vb.contains_tensor(name))
             .map_err(|m| Error::checkpoint(&files.weights[0], m))?;
-        let mut network = Critic::load(vb, &prefixes, &config, preprocessor.prompt().special_tokens(), Weights::Fixed)
+        let network = Critic::load(vb, &prefixes, &config, preprocessor.prompt().special_tokens(), Weights::Fixed)
             .map_err(|e| Error::checkpoint(&files.weights[0], format!("weights do not match config.json: {e}")))?;
-        // A loaded checkpoint's weights never change: greedy decoding may read the head's int8 screen.
-        network.set_greedy_screen(true)?;
         Ok(Self { network, preprocessor, config, files })
     }
 }

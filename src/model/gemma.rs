@@ -261,7 +261,10 @@ impl Gemma {
             .collect::<Result<Vec<_>>>()?;
         let norm = GemmaRmsNorm::load(vb.pp("norm"), cfg.hidden_size, cfg.rms_norm_eps, weights)?;
         let lm_head = candle_nn::Linear::new(embed_tokens.embeddings().clone(), None);
-        Ok(Self { embed_tokens, layers, norm, lm_head, greedy_screen: None, cfg: cfg.clone() })
+        let mut gemma = Self { embed_tokens, layers, norm, lm_head, greedy_screen: None, cfg: cfg.clone() };
+        // Fixed weights never change: greedy decoding may read the head's int8 screen.
+        gemma.set_greedy_screen(weights == Weights::Fixed)?;
+        Ok(gemma)
     }
 
     /// Text embeddings, scaled by sqrt(hidden) as Gemma does for text (and only for text).
@@ -278,8 +281,8 @@ impl Gemma {
     /// With `enabled`, builds the int8 screen that greedy decoding then reads instead of the whole LM head (a
     /// quarter of its bytes, for the same tokens), on the CPU in f32 only: there a decode step is bound by
     /// reading the head from memory. Costs an int8 copy of the embeddings; the weights must not change
-    /// afterwards (serving only, never a model being trained). Elsewhere, for a table without finite values,
-    /// or with `enabled` false, decoding multiplies the full head.
+    /// afterwards, so [`Gemma::load`] enables it for [`Weights::Fixed`] ones. Elsewhere, for a table without
+    /// finite values, or with `enabled` false, decoding multiplies the full head.
     pub fn set_greedy_screen(&mut self, enabled: bool) -> Result<()> {
         let table = self.embed_tokens.embeddings();
         self.greedy_screen = match enabled && table.device().is_cpu() && table.dtype() == DType::F32 {
@@ -369,7 +372,7 @@ mod tests {
         .unwrap();
         let varmap = candle_nn::VarMap::new();
         let mut gemma =
-            Gemma::load(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg, Weights::Fixed).unwrap();
+            Gemma::load(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg, Weights::Live).unwrap();
         // Final-normed states of random activations, and one zero row: that one ties every token, is not
         // screened, and takes the full product's first maximum.
         let x = Tensor::randn(0f32, 1.0, (1, 40, 64), &Device::Cpu).unwrap();
